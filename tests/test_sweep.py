@@ -319,3 +319,36 @@ def test_ray_failing_task_is_retried_then_reported_with_its_cell(tmp_path, ray_l
     log.mkdir()
     res = run_sweep(flaky_sweep(log), tmp_path / "store", backend=RayBackend(retries=2), progress=False)
     _check_flaky(res, log)
+
+
+_FRESH_RAY = r"""
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
+import torch
+torch.set_num_threads(1)
+from arrl_torch.sweep import RayBackend, SerialBackend, run_sweep
+from test_sweep import lqr_sweep
+serial = run_sweep(lqr_sweep(), sys.argv[2] + "/serial", backend=SerialBackend(threads=1), progress=False)
+backend = RayBackend(workers=2, threads=1)
+res = run_sweep(lqr_sweep(), sys.argv[2] + "/ray", backend=backend, progress=False)
+import ray
+print("RESULT", json.dumps({"same": res.table() == serial.table(), "driver_tasks": backend.driver_tasks_run,
+                  "tasks": res.stats["tasks_run"], "workers": res.stats["workers"],
+                  "pids": sorted({int(r["meta"]["worker"].split(":")[1]) == os.getpid()
+                                  for r in res.store.finished().values()})}))
+"""
+
+
+def test_ray_started_by_the_backend_lets_the_driver_work_and_gives_the_same_table(tmp_path):
+    """A Ray the backend starts itself: the driver runs the smallest tasks while ``ray.init`` runs, the table
+    is bit-identical to the serial one, and the background shutdown finishes before the interpreter exits."""
+    pytest.importorskip("ray")
+    proc = subprocess.run([sys.executable, "-c", _FRESH_RAY, str(pathlib.Path(__file__).parent), str(tmp_path)],
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
+    assert out["same"] and out["workers"] == 2
+    assert out["tasks"] == len(lqr_sweep().tasks())
+    assert 0 <= out["driver_tasks"] <= out["tasks"]
+

@@ -168,6 +168,26 @@ def _driver_paths() -> list:
     return out
 
 
+_SHUTDOWN: list = []     # the background thread of the last ray.shutdown, if any
+
+
+def _shutdown_in_background() -> None:
+    """``ray.shutdown()`` in a thread (it takes a second or more); :func:`_join_shutdown` waits for it, and
+    so does the interpreter's exit (the thread is not a daemon)."""
+    import threading
+    import ray
+    _join_shutdown()
+    thread = threading.Thread(target=ray.shutdown, name="arrl-sweep-ray-shutdown", daemon=False)
+    thread.start()
+    _SHUTDOWN.append(thread)
+
+
+def _join_shutdown() -> None:
+    """Wait for a background ``ray.shutdown`` started by :meth:`RayBackend.stop`."""
+    while _SHUTDOWN:
+        _SHUTDOWN.pop().join()
+
+
 class RayBackend:
     """Run tasks on Ray: a local instance by default (``ray.init`` with the machine's cores), or a
     cluster with ``address`` (or the ``RAY_ADDRESS`` environment variable).
@@ -182,15 +202,22 @@ class RayBackend:
     init_kwargs : dict, optional, more arguments for ``ray.init`` (``runtime_env`` for a cluster whose
         nodes must first receive the code, ...)
     log_to_driver : bool, forward worker output to this terminal (off: it would garble the progress bar)
+    driver_tasks : bool, when this backend starts Ray itself, let the driver run the smallest queued tasks
+        in a thread while ``ray.init`` runs (default True). They are the same task function with the same
+        threads, so the results do not change; only the seconds of start-up are used. It applies only
+        when the driver's torch threads equal ``threads``.
 
     If Ray is already initialised in this process it is used as is, and left running by :meth:`stop`;
-    otherwise :meth:`start` starts it and :meth:`stop` shuts it down.
+    otherwise the first :meth:`next_done` starts it (so that the driver can work meanwhile) and
+    :meth:`stop` shuts it down in a background thread: the caller goes on (writing figures, say) while Ray
+    stops, and the next start, or the interpreter's exit, waits for it.
     """
 
     name = "ray"
 
     def __init__(self, *, address: Optional[str] = None, workers: Optional[int] = None, threads: int = 1,
-                 retries: int = 2, init_kwargs: Optional[dict] = None, log_to_driver: bool = False):
+                 retries: int = 2, init_kwargs: Optional[dict] = None, log_to_driver: bool = False,
+                 driver_tasks: bool = True):
         if workers is not None and (not isinstance(workers, int) or workers < 1):
             raise ParameterError(f"workers: expected an integer >= 1 or None, got {workers!r}")
         if not isinstance(threads, int) or threads < 1:
@@ -201,10 +228,16 @@ class RayBackend:
         self.requested_workers, self.threads, self.retries = workers, threads, retries
         self.init_kwargs = dict(init_kwargs or {})
         self.log_to_driver = log_to_driver
+        self.driver_tasks = bool(driver_tasks)
         self.workers: Optional[int] = workers
         self._owns = False
         self._refs: dict = {}
         self.startup_s: Optional[float] = None
+        self._payload = None
+        self._booted = False
+        self._buffer: collections.deque = collections.deque()     # tasks submitted before Ray is up
+        self._local_done: collections.deque = collections.deque()  # (task, Outcome) run by the driver
+        self.driver_tasks_run = 0
 
     @staticmethod
     def available() -> bool:
@@ -217,40 +250,119 @@ class RayBackend:
 
     def start(self, cell, cell_batch) -> None:
         try:
-            import ray
-            from ray import cloudpickle
+            import ray  # noqa: F401
+            from ray import cloudpickle  # noqa: F401
         except ImportError as exc:
             raise ImportError("RayBackend needs Ray: pip install 'ray[default]>=2.9' (or use SerialBackend)") from exc
+        _join_shutdown()
+        self._payload = (cell, cell_batch)
+        self._booted = False
+        self._buffer.clear()
+        self._local_done.clear()
+        self.driver_tasks_run = 0
+        if ray.is_initialized():
+            self._boot()
+
+    def _boot(self) -> None:
+        """Start (or attach to) Ray, then submit the buffered tasks. With ``driver_tasks`` and a Ray that
+        this backend starts, a thread of the driver runs the smallest buffered tasks meanwhile."""
+        import ray
+        from ray import cloudpickle
         t0 = time.perf_counter()
+        helper = None
         if not ray.is_initialized():
             address = self.address or os.environ.get("RAY_ADDRESS")
             kw = dict(include_dashboard=False, log_to_driver=self.log_to_driver, configure_logging=False)
             kw.update(self.init_kwargs)
-            if address:
-                ray.init(address=address, **kw)
-            else:
-                ray.init(num_cpus=self.requested_workers or os.cpu_count() or 1, **kw)
+            helper = self._driver_helper() if self.driver_tasks and self._buffer else None
+            try:
+                if address:
+                    ray.init(address=address, **kw)
+                else:
+                    ray.init(num_cpus=self.requested_workers or os.cpu_count() or 1, **kw)
+            except BaseException:
+                if helper is not None:
+                    helper[1].set()
+                    helper[0].join()
+                raise
+            if helper is not None:
+                helper[1].set()                      # take no new task; the one in hand is finished
             self._owns = True
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = max(1, cpus // self.threads)
         self.startup_s = time.perf_counter() - t0
-        blob = cloudpickle.dumps((cell, cell_batch))
+        blob = cloudpickle.dumps(self._payload)
         self._digest = hashlib.sha256(blob).hexdigest()
         self._blob = ray.put(blob)
         self._paths = _driver_paths()
         self._remote = ray.remote(_ray_entry).options(num_cpus=self.threads, max_retries=self.retries,
                                                      retry_exceptions=True)
+        self._booted = True
+        while True:
+            try:
+                task = self._buffer.popleft()
+            except IndexError:
+                break
+            self._submit_remote(task)
+        if helper is not None:
+            helper[0].join()
 
-    def submit(self, task: Task) -> None:
+    def _driver_helper(self):
+        """A thread that runs buffered tasks, smallest first (the sweep submits them largest first), until
+        its event is set. Only when the driver's torch threads match the workers', so results are equal."""
+        import threading
+        import torch
+        if torch.get_num_threads() != self.threads:
+            return None
+        stop = threading.Event()
+        cell, cell_batch = self._payload
+
+        def work():
+            while not stop.is_set():
+                try:
+                    task = self._buffer.pop()
+                except IndexError:
+                    return
+                last = None
+                for attempt in range(1, self.retries + 2):
+                    try:
+                        out = run_task(cell, cell_batch, task.params, task.seeds)
+                    # The same supervisor boundary as SerialBackend.next_done: a cell's exception is recorded.
+                    except Exception as exc:  # noqa: BLE001
+                        last = _error_record(exc)
+                        continue
+                    self._local_done.append((task, Outcome(results=out["results"], elapsed_s=out["elapsed_s"],
+                                                           worker=out["worker"], attempts=attempt,
+                                                           extra={"driver": True})))
+                    break
+                else:
+                    self._local_done.append((task, Outcome(error=last, attempts=self.retries + 1)))
+                self.driver_tasks_run += 1
+
+        thread = threading.Thread(target=work, name="arrl-sweep-driver-tasks", daemon=True)
+        thread.start()
+        return thread, stop
+
+    def _submit_remote(self, task: Task) -> None:
         ref = self._remote.remote(self._blob, self._digest, self._paths, list(task.params), list(task.seeds),
                                   self.threads)
         self._refs[ref] = task
 
+    def submit(self, task: Task) -> None:
+        if self._booted:
+            self._submit_remote(task)
+        else:
+            self._buffer.append(task)
+
     def pending(self) -> int:
-        return len(self._refs)
+        return len(self._refs) + len(self._buffer) + len(self._local_done)
 
     def next_done(self) -> tuple:
         import ray
+        if not self._booted:
+            self._boot()
+        if self._local_done:
+            return self._local_done.popleft()
         done, _ = ray.wait(list(self._refs), num_returns=1)
         ref = done[0]
         task = self._refs.pop(ref)
@@ -268,13 +380,17 @@ class RayBackend:
         for ref in list(self._refs):
             ray.cancel(ref, force=True)
         self._refs.clear()
+        self._buffer.clear()
+        self._local_done.clear()
         if self._owns and ray.is_initialized():
-            ray.shutdown()
+            _shutdown_in_background()
         self._owns = False
+        self._booted = False
 
     def describe(self) -> dict:
         return {"backend": self.name, "workers": self.workers, "retries": self.retries, "threads": self.threads,
-                "address": self.address or os.environ.get("RAY_ADDRESS"), "startup_s": self.startup_s}
+                "address": self.address or os.environ.get("RAY_ADDRESS"), "startup_s": self.startup_s,
+                "driver_tasks": self.driver_tasks_run}
 
 
 def make_backend(name: str = "serial", *, workers: Optional[int] = None, address: Optional[str] = None,
