@@ -159,7 +159,9 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
     Gamma = C.new_zeros(*batch, p + n * m, p)
     for col in range(p):
         idx = torch.cat([torch.arange(ne, device=C.device), ne + torch.nonzero(mask[:, col]).squeeze(-1)])
-        g = torch.linalg.lstsq(RX[..., :, idx], Rz[..., :, col:col + 1]).solution[..., 0] / scale[..., idx]
+        # driver "gels" (Householder QR): CPU's default "gelsy" is not bit-reproducible from call to call.
+        g = torch.linalg.lstsq(RX[..., :, idx], Rz[..., :, col:col + 1], driver="gels").solution[..., 0] \
+            / scale[..., idx]
         Gamma[..., idx[ne:] - ne, col] = g[..., ne:]
     return Gamma
 

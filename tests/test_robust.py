@@ -15,8 +15,6 @@ from arrl_torch.robust import denoise, integral_regression, learn_robust, produc
 EXACT_RTOL = 1e-7
 # Noise-free Gamma vs the hand-built one: the fit inherits the RK4 integral accuracy (~1e-9 relative).
 GAMMA_RTOL = 1e-6
-# Repeated runs on identical data: round-off only.
-REPEAT_ATOL = 1e-12
 # Mean of N draws within 5 standard errors of the closed form (false alarm ~ 6e-7).
 Z_SE = 5.0
 
@@ -116,8 +114,10 @@ def test_seed_repeatable(consensus):
     assert torch.equal(m1.x, m2.x) and torch.equal(m1.Ixx, m2.Ixx)
     r1 = learn_robust(m1, st["Q"], st["R"], st["K0"], check_stability=False)
     r2 = learn_robust(m2, st["Q"], st["R"], st["K0"], check_stability=False)
-    # same data; the LAPACK calls may differ in the last bits between runs, so round-off tolerance
-    np.testing.assert_allclose(r1.K.numpy(), r2.K.numpy(), rtol=0, atol=REPEAT_ATOL)
+    # same data, same bits: no call of a driver that is not reproducible (LAPACK gelsy differs from call to
+    # call in the last bits), so a sweep's cell does not depend on what its process computed before
+    assert torch.equal(integral_regression(m1), integral_regression(m1))
+    assert torch.equal(r1.K, r2.K)
 
 
 def test_rejects_unknown_structure(consensus):
