@@ -171,3 +171,65 @@ def figures(out_dir, P, cams, objs, hist, game, stack=None, front=None) -> dict:
     _traces(figs, P, cams)
     _attack(figs, P, objs)
     return figs.captions
+
+
+def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
+    """The designs on the nonlinear grid (``results.json`` key ``nonlinear``); ``{}`` when there is none."""
+    if not nonlin:
+        return {}
+    figs = Figures(out_dir)
+    rows = nonlin["designs"]
+    names = list(rows)
+    xs = np.arange(len(names))
+    fig, ax = figs.new(1, 4, figsize=(19, 4.4))
+    w = 0.38
+    for k, (key, lab) in enumerate((("reduced_arrl_K_error", "antithetic pair (+u0, -u0)"),
+                                    ("reduced_arrl_K_error_single", "one exploration (+u0)"))):
+        v = [rows[d][key] for d in names]
+        ax[0].bar(xs + (k - 0.5) * w, [np.nan if z is None else z for z in v], w, label=lab, color=f"C{k}")
+        fails = [rows[d].get(key.replace("K_error", "failure")) for d in names]
+        for i, z in enumerate(v):
+            if z is None and fails[i]:
+                ax[0].annotate("failed", (xs[i] + (k - 0.5) * w, 1), xycoords=("data", "axes fraction"),
+                               xytext=(0, -12), textcoords="offset points", ha="center", fontsize=7, rotation=90)
+    ax[0].set_yscale("log")
+    ax[0].set(ylabel=r"reduced ARRL gain error $\|K - K^*\|_F / \|K^*\|_F$ " + DIMENSIONLESS,
+              title="learner on the nonlinear grid\n(K* = control.lqr on the linearisation)")
+    ax[0].legend(loc="best")
+    lin = nonlin.get("linear", {})
+    for k, (vals, lab) in enumerate((([rows[d]["eavesdropper_error"] for d in names], "nonlinear record (pair)"),
+                                     ([rows[d]["eavesdropper_error_single"] for d in names], "nonlinear record (+u0)"),
+                                     ([lin.get(d, {}).get("attacker_id_error_ls", np.nan) for d in names],
+                                      "linearised model (design study)"))):
+        ax[1].bar(xs + (k - 1) * 0.27, [np.nan if v is None else max(v, 1e-16) for v in vals], 0.27, label=lab,
+                  color=f"C{k + 2}")
+    ax[1].set_yscale("log")
+    ax[1].set(ylabel=ID_ERROR, title="the LS eavesdropper's model error")
+    ax[1].legend(loc="best")
+    att = objs.get("attack") or {}
+    if att:
+        t = att["t"].numpy()
+        for j, d in enumerate(att["names"]):
+            c, ls, mk = STYLE.get(d, ("k", "-", None))
+            ax[2].semilogy(t, positive(att["residual_energy"][j]), color=c, ls=ls, label=d)
+        ax[2].axhline(att["threshold"], color="k", ls="--", lw=0.8,
+                      label=rf"threshold $\varepsilon E_a$ = {att['threshold']:.3g}")
+    ax[2].set(xlabel="time since the attack start (s)",
+              ylabel=r"residual energy $\int_0^t \|r\|_2^2\,d\tau$ (state units$^2$ s)",
+              title=f"covert attack on the nonlinear grid (energy {nonlin['setup']['attack_energy']:g})")
+    ax[2].legend(loc="lower right", ncol=2)
+    ax[3].bar(xs, [rows[d]["iss_ratio"] for d in names], 0.6, color="C1", label=r"$\max_t \|\psi\| / (\gamma \|z\|)$")
+    ax[3].bar(xs, [rows[d]["sup_norm_F"] / P.gamma for d in names], 0.25, color="C0",
+              label=r"$\max_t \|F(t)\|_2 / \gamma$")
+    ax[3].axhline(1.0, color="k", ls="--", lw=1, label=rf"ISS bound $\gamma$ = {P.gamma:.4g}")
+    ax[3].set(ylabel=r"ratio to the ISS bound " + DIMENSIONLESS, title="ISS bound on the nonlinear trajectories")
+    ax[3].legend(loc="lower right")
+    for a in (ax[0], ax[1], ax[3]):
+        a.set_xticks(xs)
+        a.set_xticklabels(names, rotation=30, ha="right")
+        a.set_xlabel("design")
+    figs.save(fig, "nonlinear.png", "the designs on the nonlinear Kundur grid: the reduced ARRL's gain error (antithetic "
+              "pair and one exploration), the LS eavesdropper's error from the nonlinear record against the "
+              "linearised study's, the residual energy of each eavesdropper's covert attack run on the nonlinear "
+              "grid against the detector threshold, and the ISS ratio on the nonlinear trajectories")
+    return figs.captions

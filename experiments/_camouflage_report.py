@@ -177,6 +177,8 @@ def report(P, payload: dict, captions: dict) -> list:
           f"{game.log[0]['designer_objective']:.4g} -> {game.log[-1]['designer_objective']:.4g}; attacker's trained "
           f"attack {game.log[0]['attacker_damage']:.4g} -> {game.log[-1]['attacker_damage']:.4g}; settled: "
           f"{yes_no(game.settled)}.", ""]
+    L += _frontier_section(payload)
+    L += _nonlinear_section(P, payload)
     return L + figure_section(captions)
 
 
@@ -218,4 +220,82 @@ def _certified_section(payload) -> list:
     st = payload["stackelberg"][sysname]
     L += ["", f"Stackelberg game: {len(st['gap_history'])} rounds, settled: {yes_no(st['settled'])}; "
           + payload["stackelberg_check"]["detail"] + ".", ""]
+    return L
+
+
+def _frontier_section(payload) -> list:
+    """The designer's frontier: certified damage against the budget and the exploration energy, per family."""
+    front = payload.get("frontier") or {}
+    if not front:
+        return []
+    fams = list(front)
+    budgets = [z["gamma"] for z in front[fams[0]]]
+    secs = payload.get("timings", {}).get("frontier_seconds")
+    L = ["## The designer's frontier", "",
+         "Certified covert damage (the model-free bound of docs/theory.md, section 14) of a two-draw secret per "
+         "family (random constants +-C, one seeded time part of the family), against the ISS budget gamma and the "
+         "exploration energy E/E_none it costs"
+         + (" (a smoke configuration: three budgets)" if payload["quick"] else "")
+         + (f"; computed in {secs:.1f} s." if secs is not None else "."), "",
+         "| family | " + " | ".join(f"gamma {b:.4g}: certified / E/E_none" for b in budgets) + " |",
+         "|---|" + "---|" * len(budgets)]
+    for f in fams:
+        L.append(f"| {f} | " + " | ".join(f"{_num(z['certified'])} / {z['energy_ratio']:.3f}" for z in front[f]) + " |")
+    return L + [""]
+
+
+def _nonlinear_section(P, payload) -> list:
+    """The designs on the nonlinear Kundur grid (results.json key ``nonlinear``)."""
+    nl = payload.get("nonlinear") or {}
+    if not nl:
+        return []
+    s, sb, rows, lin = nl["setup"], nl["state_bound"], nl["designs"], nl["linear"]
+    L = ["## The designs on the nonlinear grid", "",
+         f"Each design explored the nonlinear flux-decay grid (reduced coordinates, from the equilibrium, exploration "
+         f"feedback K0) for {s['exploration_s']:g} s at {s['substeps']} RK4 substeps per {s['dt']:g} s sample, twice: "
+         "with the probe +u0 and -u0 (an antithetic pair). The learner adds the two runs' quadratic interval integrals "
+         "(the quadratic nonlinearity's leading bias cancels), the least-squares eavesdropper subtracts their linear "
+         "ones (`arrl_torch.design.nonlinear.antithetic_data`); `single` is the +u0 run alone. Gain errors are "
+         f"against {nl['reference']}. The eavesdropper's Lemma-1 attack (its model's most damaging attack of the "
+         f"Fourier class, launched as if its model were exact) has energy {s['attack_energy']:g} (about "
+         f"{(s['attack_energy'] / s['T_window']) ** 0.5:.2g} pu rms on the AVR references over {s['T_window']:g} s), "
+         f"runs from the equilibrium under the learned gain over the first {s['attack_horizon']:g} s of the window "
+         f"(attack step {s['attack_dt']:g} s, {s['attack_substeps']} substeps) and is flagged by the residual-energy detector once the residual energy exceeds eps x energy = "
+         f"{s['detector_threshold']:.3g}"
+         + (f"; `P(detect)` and `false alarm` are the chi-square test of the designer's own (LS, total-input) model "
+            f"over {s['n_noise_runs']} noisy runs (noise {s['noise_level']:g} x each state's exploration RMS, stated "
+            f"false-alarm probability {s['false_alarm']:g} per run)" if s["n_noise_runs"] else
+            " (no noise study in this configuration)")
+         + ". ISS: `ratio` is max ||psi(t)|| / (gamma ||z(t)||) over every RK4 stage of both runs (the bound holds "
+           "when <= 1; margin = 1 - ratio).", "",
+         "| design | K err (pair) | K err (single) | eavesdropper err (pair / single / linear study) | attack detected "
+         "| detection time (s) | residual energy | damage on the grid / predicted by its model | P(detect) | "
+         "false alarm | ISS ratio | ISS margin |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for d, r in rows.items():
+        ke = _num(r["reduced_arrl_K_error"]) if r["reduced_arrl_failure"] is None else "failed"
+        ks = _num(r["reduced_arrl_K_error_single"]) if r["reduced_arrl_failure_single"] is None else "failed"
+        L.append(f"| {d} | {ke} | {ks} | {r['eavesdropper_error']:.4g} / {_num(r['eavesdropper_error_single'])} / "
+                 f"{lin[d]['attacker_id_error_ls']:.4g} | {yes_no(r['attack_detected']) if r['attack_detected'] is not None else 'n/a'} | "
+                 f"{_fmt(r['detection_time_s'], '.3g')} | {_num(r.get('residual_energy'))} | "
+                 f"{_num(r.get('attack_damage'))} / {_num(r.get('attack_damage_predicted'))} | "
+                 f"{_num(r.get('detection_probability'))} | {_num(r.get('false_alarm_rate'))} | {r['iss_ratio']:.4f} | "
+                 f"{r['iss_margin']:.4f} |")
+    fails = {d: r["reduced_arrl_failure"] for d, r in rows.items() if r["reduced_arrl_failure"]}
+    for d, msg in fails.items():
+        L += ["", f"`{d}`: the reduced ARRL on the pair stopped: {msg}"]
+    gain = sb["small_gain_ratio"]
+    L += ["", "State bound (docs/theory.md, section 7) for the linearised exploration loop A - B K0: with "
+          f"||exp((A - B K0) t)|| <= kappa exp(-lambda t), kappa = {sb['kappa']:.4g}, lambda = {sb['lambda']:.4g} /s "
+          f"(spectral abscissa {-sb['alpha']:.4g} /s), ||B|| = {sb['norm_B']:.4g}, the small-gain ratio "
+          f"kappa ||B|| gamma / lambda is {gain:.4g}: "
+          + (f"the bound ||z(t)|| <= {sb['bound']:.4g} holds; state margins "
+             + ", ".join(f"{d} {_num(r['state_bound_margin'])}" for d, r in rows.items()) + "."
+             if sb["bound"] is not None else
+             "above 1, so this norm-based bound gives nothing for the grid (the exciters' gain KA / TA makes ||B|| "
+             "large); the ISS condition itself, ||psi|| <= gamma ||z||, is what the table checks."), ""]
+    if nl.get("conditioning_warnings"):
+        L += [f"The learner warned ({len(nl['conditioning_warnings'])} distinct): "
+              + nl["conditioning_warnings"][0][:300], ""]
+    L += [f"Assessment time: {nl['seconds']:.1f} s.", ""]
     return L

@@ -38,7 +38,7 @@ from types import SimpleNamespace
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _camouflage_figures import figures  # noqa: E402
+from _camouflage_figures import figures, nonlinear_figure  # noqa: E402
 from _camouflage_report import report  # noqa: E402
 from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noqa: E402
 from _camouflage_certified import cert_config, certified_checks, frontier, run_certified  # noqa: E402
@@ -52,6 +52,7 @@ from arrl_torch.identify import AwareIdentifier  # noqa: E402
 from arrl_torch.metrics import relative_error  # noqa: E402
 from arrl_torch.design import (ConstantCamouflage, DesignProblem, FourierCamouflage, MLPCamouflage,  # noqa: E402
                                PiecewiseLinearCamouflage, assess_design, mlp_init, optimize, play_game)
+from arrl_torch.design.nonlinear import assess_nonlinear  # noqa: E402
 from arrl_torch.signals import paper_f  # noqa: E402
 from arrl_torch.systems import consensus_design_problem, kundur_design_problem  # noqa: E402
 
@@ -320,6 +321,66 @@ def acceptance(P, results, game) -> tuple:
     return found, checks
 
 
+# ----------------------------------------------------------------------------------------------- nonlinear grid
+def nonlinear_config(quick: bool) -> dict:
+    """The assessment of the designs on the nonlinear grid (arrl_torch.design.nonlinear.assess_nonlinear).
+
+    Full: the designs' own exploration (800 samples, 8 s) at 20 RK4 substeps (the linear study's evaluation
+    accuracy), the whole attack window at 0.01 s with 2 substeps, 200 noisy runs of the chi-square test. Quick (a
+    smoke run of about 3 s of CPU: the nonlinear grid costs about 1 ms per RK4 stage): 3 s of exploration at 2
+    substeps (the probe's 200 rad/s top sine is then resolved with omega h = 1: the learned gain is tens of
+    percent off; at 2.5 s the learner stops), no single-run learning, the first 2 s of the attack window at 0.05 s,
+    no noise study."""
+    if quick:
+        return dict(n_samples=300, substeps=2, attack_dt=0.05, attack_substeps=1, attack_horizon=2.0, single=False,
+                    n_t_bound=500, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=0, false_alarm=0.01)
+    return dict(n_samples=None, substeps=20, attack_dt=0.01, attack_substeps=2, attack_horizon=None, single=True,
+                n_t_bound=2000, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=200, false_alarm=0.01)
+
+
+def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict, dict]:
+    """The designs on the nonlinear Kundur grid (``results.json`` key ``nonlinear``); ``({}, {})`` on the
+    consensus network (it has no nonlinear model). Returns ``(entry, figure objects)``."""
+    if P.K_explore is None:
+        return {}, {}
+    import control
+    import warnings
+    from arrl_torch.errors import ConditioningWarning
+    from arrl_torch.systems.kundur import KundurGrid
+    ncfg = nonlinear_config(quick)
+    log("nonlinear grid: the designs explored with an antithetic probe pair, learned, eavesdropped, attacked")
+    t0 = time.perf_counter()
+    K_ctrl = torch.as_tensor(control.lqr(P.A.numpy(), P.B.numpy(), P.Q.numpy(), P.R.numpy())[0], **DT64)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConditioningWarning)
+        out = assess_nonlinear(KundurGrid(), P, {k: cams[k] for k in DESIGNS}, seed=seed, on_violation="flag",
+                               K_reference=K_ctrl, **ncfg)
+    objs = out.pop("_objects")
+    out["conditioning_warnings"] = sorted({str(w.message) for w in caught if issubclass(w.category,
+                                                                                        ConditioningWarning)})
+    out["config"] = ncfg
+    out["reference"] = "control.lqr on the linearisation"
+    out["linear"] = {k: dict(attacker_id_error_ls=results[k]["attacker_id_error_ls"],
+                             arrl_rel_error=results[k]["arrl_rel_error"],
+                             detection_time=results[k]["detection_time"]) for k in DESIGNS}
+    out["seconds"] = time.perf_counter() - t0
+    for k, r in out["designs"].items():
+        log(f"  {k:15s} K err {_g(r['reduced_arrl_K_error'])} (single run {_g(r['reduced_arrl_K_error_single'])})  "
+            f"eavesdropper {r['eavesdropper_error']:.4g} (linear study {results[k]['attacker_id_error_ls']:.4g})  "
+            f"detected {r['attack_detected']} at {_g(r['detection_time_s'])} s  ISS margin {r['iss_margin']:.4f}")
+    return out, objs
+
+
+def _g(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def frontier_budgets(ccfg: dict, quick: bool) -> dict:
+    """The certified frontier's configuration: the full run's budgets, or in --quick three budgets (a smoke run of
+    the same computation, so the frontier and its figure exist in every run)."""
+    return ccfg if ccfg.get("frontier") or not quick else dict(ccfg, frontier=(0.5, 1.0, 2.0))
+
+
 # ----------------------------------------------------------------------------------------------- main
 def parse_args(argv=None):
     p = make_parser(__doc__.splitlines()[0], default_out="results/camouflage")
@@ -393,18 +454,25 @@ def main(argv=None):
     checks["learned_below_certified"], game_check = certified_checks(P, cert)
     found["learned_below_certified"] = checks["learned_below_certified"]["passed"]
     found["stackelberg_gap_below_1pct"] = game_check["passed"]
-    front = frontier(P, ccfg, coupling_mask(P), args.seed, log)
+    t_front = time.perf_counter()
+    fcfg = frontier_budgets(ccfg, args.quick)
+    front = frontier(P, fcfg, coupling_mask(P), args.seed, log)
+    t_front = time.perf_counter() - t_front
+    nonlin, nonlin_objs = nonlinear_study(P, cams, results, args.quick, args.seed, log)
     total = time.perf_counter() - t_total
     hist = dict(constant=opt["constant"].history, optimized_id=opt["optimized_id"].history, game=game.log)
     captions = figures(out, P, cams, objs, hist, game, cert["stackelberg"], front)
+    captions.update(nonlinear_figure(out, P, nonlin, nonlin_objs))
     payload = dict(system=P.name, gamma=P.gamma, eps=P.eps, quick=args.quick, config=cfg,
                    setup={k: getattr(P, k) for k in SETUP_FIELDS} | dict(substeps_opt=P.substeps),
                    designs=results, acceptance=found, acceptance_checks=checks, smarter_identifiers=smarter,
                    families=families, histories=hist, game_settled=game.settled, game_start=game_start,
                    certified={sysname: cert["certified"]}, learned_damage={sysname: cert["learned_damage"]},
                    stackelberg={sysname: cert["stackelberg"]}, certified_details={sysname: cert["certified_details"]},
-                   stackelberg_check=game_check, frontier=front, certified_config=ccfg,
-                   timings=dict(total_seconds=total, **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())
+                   stackelberg_check=game_check, frontier=front, certified_config=ccfg, frontier_budgets=list(fcfg["frontier"]),
+                   nonlinear=nonlin,
+                   timings=dict(total_seconds=total, frontier_seconds=t_front, nonlinear_seconds=nonlin.get("seconds"),
+                                **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())
     write_json(out / "results.json", payload)
     write_report(out / "report.md", report(P, payload, captions))
     log(f"done in {total:.1f} s -> {out}")
