@@ -145,19 +145,24 @@ def _stackelberg(figs, stack):
 
 
 def _frontier(figs, front):
+    certified = any(z["certified"] is not None for rows in front.values() for z in rows)
+    key = "certified" if certified else "class_best_response"
+    what = "certified (model-free) damage" if certified else "class best-response damage"
     fig, ax = figs.new(1, 2, figsize=(11, 4))
     for k, (fam, rows) in enumerate(front.items()):
         mk = MARKERS[k % len(MARKERS)]
-        ax[0].plot([z["gamma"] for z in rows], [z["certified"] for z in rows], marker=mk, label=fam)
-        ax[1].plot([z["energy_ratio"] for z in rows], [z["certified"] for z in rows], marker=mk, label=fam)
-    ax[0].set(xlabel=r"ISS budget $\gamma$ (same unit as $F$)", ylabel=DAMAGE, title="certified damage vs budget")
+        y = [np.nan if z[key] is None else z[key] for z in rows]
+        ax[0].plot([z["gamma"] for z in rows], y, marker=mk, label=fam)
+        ax[1].plot([z["energy_ratio"] for z in rows], y, marker=mk, label=fam)
+    ax[0].set(xlabel=r"ISS budget $\gamma$ (same unit as $F$)", ylabel=DAMAGE, title=f"{what} vs budget")
     ax[1].set(xlabel=r"exploration energy $E / E_{none}$ " + DIMENSIONLESS, ylabel=DAMAGE,
-              title="certified damage vs exploration energy")
+              title=f"{what} vs exploration energy")
     for a in ax:
         a.legend(title="family")
-    return figs.save(fig, "frontier.png", "the designer's frontier: certified covert damage of a two-draw secret "
+    return figs.save(fig, "frontier.png", f"the designer's frontier: {what} of a two-draw secret "
                      "(random constants +-C, one seeded time part per family) "
-                     "against the budget gamma and the exploration energy, per family")
+                     "against the budget gamma and the exploration energy, per family"
+                     + ("" if certified else " (--quick: the class best response, not the model-free bound)"))
 
 
 def figures(out_dir, P, cams, objs, hist, game, stack=None, front=None) -> dict:
@@ -190,8 +195,8 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
         fails = [rows[d].get(key.replace("K_error", "failure")) for d in names]
         for i, z in enumerate(v):
             if z is None and fails[i]:
-                ax[0].annotate("failed", (xs[i] + (k - 0.5) * w, 1), xycoords=("data", "axes fraction"),
-                               xytext=(0, -12), textcoords="offset points", ha="center", fontsize=7, rotation=90)
+                ax[0].annotate("learner stopped", (xs[i] + (k - 0.5) * w, 0.03), xycoords=("data", "axes fraction"),
+                               ha="center", va="bottom", fontsize=7, rotation=90)
     ax[0].set_yscale("log")
     ax[0].set(ylabel=r"reduced ARRL gain error $\|K - K^*\|_F / \|K^*\|_F$ " + DIMENSIONLESS,
               title="learner on the nonlinear grid\n(K* = control.lqr on the linearisation)")
@@ -218,12 +223,14 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
               ylabel=r"residual energy $\int_0^t \|r\|_2^2\,d\tau$ (state units$^2$ s)",
               title=f"covert attack on the nonlinear grid (energy {nonlin['setup']['attack_energy']:g})")
     ax[2].legend(loc="lower right", ncol=2)
-    ax[3].bar(xs, [rows[d]["iss_ratio"] for d in names], 0.6, color="C1", label=r"$\max_t \|\psi\| / (\gamma \|z\|)$")
-    ax[3].bar(xs, [rows[d]["sup_norm_F"] / P.gamma for d in names], 0.25, color="C0",
-              label=r"$\max_t \|F(t)\|_2 / \gamma$")
+    ax[3].bar(xs - 0.2, [rows[d]["iss_ratio"] for d in names], 0.4, color="C1",
+              label=r"$\max_t \|\psi(t)\|_2 / (\gamma \|z(t)\|_2)$ on the trajectory")
+    ax[3].bar(xs + 0.2, [rows[d]["sup_norm_F"] / P.gamma for d in names], 0.4, color="C0",
+              label=r"$\max_t \|F(t)\|_2 / \gamma$ on the RK4 stages")
     ax[3].axhline(1.0, color="k", ls="--", lw=1, label=rf"ISS bound $\gamma$ = {P.gamma:.4g}")
     ax[3].set(ylabel=r"ratio to the ISS bound " + DIMENSIONLESS, title="ISS bound on the nonlinear trajectories")
-    ax[3].legend(loc="lower right")
+    ax[3].set_ylim(0, 1.35)
+    ax[3].legend(loc="upper left", fontsize=6.5)
     for a in (ax[0], ax[1], ax[3]):
         a.set_xticks(xs)
         a.set_xticklabels(names, rotation=30, ha="right")

@@ -224,23 +224,26 @@ def _certified_section(payload) -> list:
 
 
 def _frontier_section(payload) -> list:
-    """The designer's frontier: certified damage against the budget and the exploration energy, per family."""
+    """The designer's frontier: damage against the budget and the exploration energy, per family."""
     front = payload.get("frontier") or {}
     if not front:
         return []
     fams = list(front)
     budgets = [z["gamma"] for z in front[fams[0]]]
+    what = (payload.get("frontier_config") or {}).get("quantity", "certified")
+    key = "certified" if what == "certified" else "class_best_response"
     secs = payload.get("timings", {}).get("frontier_seconds")
+    desc = ("certified covert damage (the model-free bound of docs/theory.md, section 14)" if key == "certified" else
+            "class best-response damage (docs/theory.md, section 14, (14.2); --quick does not compute the model-free "
+            "bound, which costs seconds per point)")
     L = ["## The designer's frontier", "",
-         "Certified covert damage (the model-free bound of docs/theory.md, section 14) of a two-draw secret per "
-         "family (random constants +-C, one seeded time part of the family), against the ISS budget gamma and the "
-         "exploration energy E/E_none it costs"
-         + (" (a smoke configuration: three budgets)" if payload["quick"] else "")
+         f"The {desc} of a two-draw secret per family (random constants +-C, one seeded time part of the family), "
+         "against the ISS budget gamma and the exploration energy E/E_none it costs"
          + (f"; computed in {secs:.1f} s." if secs is not None else "."), "",
-         "| family | " + " | ".join(f"gamma {b:.4g}: certified / E/E_none" for b in budgets) + " |",
+         "| family | " + " | ".join(f"gamma {b:.4g}: damage / E/E_none" for b in budgets) + " |",
          "|---|" + "---|" * len(budgets)]
     for f in fams:
-        L.append(f"| {f} | " + " | ".join(f"{_num(z['certified'])} / {z['energy_ratio']:.3f}" for z in front[f]) + " |")
+        L.append(f"| {f} | " + " | ".join(f"{_num(z[key])} / {z['energy_ratio']:.3f}" for z in front[f]) + " |")
     return L + [""]
 
 
@@ -294,8 +297,8 @@ def _nonlinear_section(P, payload) -> list:
              if sb["bound"] is not None else
              "above 1, so this norm-based bound gives nothing for the grid (the exciters' gain KA / TA makes ||B|| "
              "large); the ISS condition itself, ||psi|| <= gamma ||z||, is what the table checks."), ""]
-    if nl.get("conditioning_warnings"):
-        L += [f"The learner warned ({len(nl['conditioning_warnings'])} distinct): "
-              + nl["conditioning_warnings"][0][:300], ""]
-    L += [f"Assessment time: {nl['seconds']:.1f} s.", ""]
+    if nl.get("learner_warnings"):
+        L += [f"The learner warned {plural(len(nl['learner_warnings']), 'time')} (distinct messages, all in "
+              "results.json `nonlinear.learner_warnings`), e.g.: " + nl["learner_warnings"][0], ""]
+    L += [f"Assessment time: {nl['seconds']:.1f} s wall, {nl['cpu_seconds']:.1f} s CPU.", ""]
     return L

@@ -343,27 +343,27 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
     consensus network (it has no nonlinear model). Returns ``(entry, figure objects)``."""
     if P.K_explore is None:
         return {}, {}
-    import control
     import warnings
-    from arrl_torch.errors import ConditioningWarning
+    from arrl_torch.errors import AccuracyWarning, ConditioningWarning
     from arrl_torch.systems.kundur import KundurGrid
     ncfg = nonlinear_config(quick)
     log("nonlinear grid: the designs explored with an antithetic probe pair, learned, eavesdropped, attacked")
-    t0 = time.perf_counter()
-    K_ctrl = torch.as_tensor(control.lqr(P.A.numpy(), P.B.numpy(), P.Q.numpy(), P.R.numpy())[0], **DT64)
+    t0, c0 = time.perf_counter(), time.process_time()
+    K_ref, ref = reference_gain(P, quick)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConditioningWarning)
+        warnings.simplefilter("always", AccuracyWarning)
         out = assess_nonlinear(KundurGrid(), P, {k: cams[k] for k in DESIGNS}, seed=seed, on_violation="flag",
-                               K_reference=K_ctrl, **ncfg)
+                               K_reference=K_ref, **ncfg)
     objs = out.pop("_objects")
-    out["conditioning_warnings"] = sorted({str(w.message) for w in caught if issubclass(w.category,
-                                                                                        ConditioningWarning)})
+    out["learner_warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught
+                                      if issubclass(w.category, (ConditioningWarning, AccuracyWarning))})
     out["config"] = ncfg
-    out["reference"] = "control.lqr on the linearisation"
+    out["reference"] = ref
     out["linear"] = {k: dict(attacker_id_error_ls=results[k]["attacker_id_error_ls"],
                              arrl_rel_error=results[k]["arrl_rel_error"],
                              detection_time=results[k]["detection_time"]) for k in DESIGNS}
-    out["seconds"] = time.perf_counter() - t0
+    out["seconds"], out["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
     for k, r in out["designs"].items():
         log(f"  {k:15s} K err {_g(r['reduced_arrl_K_error'])} (single run {_g(r['reduced_arrl_K_error_single'])})  "
             f"eavesdropper {r['eavesdropper_error']:.4g} (linear study {results[k]['attacker_id_error_ls']:.4g})  "
@@ -371,14 +371,82 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
     return out, objs
 
 
+def reference_gain(P, quick: bool) -> tuple[torch.Tensor, str]:
+    """The LQR gain of the linearisation from outside the package: control.lqr (full run), or scipy's Riccati
+    solver in --quick (importing python-control costs about 2 s of CPU); ``(K, what)``."""
+    A, B, Q, R = (M.detach().cpu().numpy() for M in (P.A, P.B, P.Q, P.R))
+    if quick:
+        import numpy as np
+        import scipy.linalg
+        X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        return torch.as_tensor(np.linalg.solve(R, B.T @ X), **DT64), "scipy.linalg.solve_continuous_are on the linearisation"
+    import control
+    return torch.as_tensor(control.lqr(A, B, Q, R)[0], **DT64), "control.lqr on the linearisation"
+
+
 def _g(v) -> str:
     return "n/a" if v is None else f"{v:.3g}"
 
 
-def frontier_budgets(ccfg: dict, quick: bool) -> dict:
-    """The certified frontier's configuration: the full run's budgets, or in --quick three budgets (a smoke run of
-    the same computation, so the frontier and its figure exist in every run)."""
-    return ccfg if ccfg.get("frontier") or not quick else dict(ccfg, frontier=(0.5, 1.0, 2.0))
+QUICK_FRONTIER = (0.5, 1.0, 2.0)       # --quick: budgets as multiples of gamma
+
+
+class _TimePart:
+    """The raw values of a family, ``(m, n)`` / ``(T, m, n)``: the shared time part of a SecretCamouflage."""
+
+    def __init__(self, fc, m, n):
+        self.fc, self.m, self.n = fc, m, n
+
+    def raw(self, t):
+        return self.fc.raw(t).reshape(self.m, self.n)
+
+    def raw_grid(self, t_grid):
+        return self.fc.raw_grid(t_grid).reshape(t_grid.shape[0], self.m, self.n)
+
+
+def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict, dict]:
+    """The designer's frontier: damage per family against the budget gamma and the exploration energy.
+
+    Full run: the certified (model-free) damage of ``frontier`` (experiments/_camouflage_certified.py) at the
+    budgets of ``cert_config``. --quick (or a configuration without budgets on the grid): the same two-draw secrets
+    per family at three budgets with the class best response (``certified_damage(model_free=False)``, no ascent) in
+    place of the model-free bound, which costs seconds per point; not on the grid in --quick (0.7 s of CPU per point
+    there). Returns ``(rows per family, what was computed)``.
+    """
+    if ccfg.get("frontier") and not quick:
+        return frontier(P, ccfg, coupling_mask(P), seed, log), dict(budgets=list(ccfg["frontier"]),
+                                                                     quantity="certified")
+    if P.K_explore is not None:
+        return {}, dict(budgets=[], quantity=None)
+    from arrl_torch.design.certified import SecretCamouflage, certified_damage
+    log("frontier (quick): class best response against gamma per family")
+    mask = coupling_mask(P)
+    tg = P.t_grid()
+    m, n = P.m, P.n
+    g = torch.Generator().manual_seed(seed + 11)           # the draws of the full run's frontier
+    C = torch.randn(1, m, n, generator=g, **DT64) * mask
+    kwf = dict(t0=P.t0, T_window=P.T_explore)
+    coef = torch.randn(1, m, n, 7, generator=g, **DT64) * mask[..., None]
+    coef[..., 0] = 0
+    parts = {"constant": None, "fourier": FourierCamouflage(coef, 1.0, tg, **kwf),
+             "piecewise_linear": PiecewiseLinearCamouflage(torch.randn(1, 9, m, n, generator=g, **DT64) * mask, 1.0,
+                                                           tg, **kwf),
+             "mlp": MLPCamouflage(mlp_init(m, n, seed=seed + 11), m, n, 1.0, tg, **kwf)}
+    out = {}
+    for fam, fc in parts.items():
+        tp = None if fc is None else _TimePart(fc, m, n)
+        rows = []
+        for k in QUICK_FRONTIER:
+            sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * P.gamma, tg, exact=True)
+            with torch.no_grad():
+                cert = certified_damage(P, sec.secrets, steps=0, attack_dt=ccfg.get("attack_dt"), model_free=False)
+                _, _, data = P.explore(sec)
+            er = float(P.constraints(data).energy_ratio.mean())
+            rows.append(dict(gamma=k * P.gamma, certified=None, class_best_response=cert.best_response,
+                             energy_ratio=er, unresolved_reason=None))
+            log(f"  {fam:17s} gamma {k * P.gamma:.4g}  class best response {cert.best_response:.4g}  E/E0 {er:.3f}")
+        out[fam] = rows
+    return out, dict(budgets=list(QUICK_FRONTIER), quantity="class_best_response")
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -455,8 +523,7 @@ def main(argv=None):
     found["learned_below_certified"] = checks["learned_below_certified"]["passed"]
     found["stackelberg_gap_below_1pct"] = game_check["passed"]
     t_front = time.perf_counter()
-    fcfg = frontier_budgets(ccfg, args.quick)
-    front = frontier(P, fcfg, coupling_mask(P), args.seed, log)
+    front, front_what = designer_frontier(P, ccfg, args.quick, args.seed, log)
     t_front = time.perf_counter() - t_front
     nonlin, nonlin_objs = nonlinear_study(P, cams, results, args.quick, args.seed, log)
     total = time.perf_counter() - t_total
@@ -469,7 +536,7 @@ def main(argv=None):
                    families=families, histories=hist, game_settled=game.settled, game_start=game_start,
                    certified={sysname: cert["certified"]}, learned_damage={sysname: cert["learned_damage"]},
                    stackelberg={sysname: cert["stackelberg"]}, certified_details={sysname: cert["certified_details"]},
-                   stackelberg_check=game_check, frontier=front, certified_config=ccfg, frontier_budgets=list(fcfg["frontier"]),
+                   stackelberg_check=game_check, frontier=front, certified_config=ccfg, frontier_config=front_what,
                    nonlinear=nonlin,
                    timings=dict(total_seconds=total, frontier_seconds=t_front, nonlinear_seconds=nonlin.get("seconds"),
                                 **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())

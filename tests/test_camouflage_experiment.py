@@ -54,3 +54,21 @@ def test_acceptance_checks_and_report(quick_run):
     out, _, r = quick_run
     assert r["acceptance_checks"] and all(c["passed"] for c in r["acceptance_checks"].values()), r["acceptance_checks"]
     check_report(out)
+
+
+FAMILIES = ["constant", "fourier", "piecewise_linear", "mlp"]
+
+
+def test_frontier_in_quick(quick_run):
+    """The designer's frontier exists in --quick too (class best response at three budgets, per family)."""
+    out, _, r = quick_run
+    assert sorted(r["frontier"]) == sorted(FAMILIES)
+    assert r["frontier_config"]["quantity"] == "class_best_response"
+    for fam, rows in r["frontier"].items():
+        gammas = [z["gamma"] for z in rows]
+        assert len(rows) == 3 and gammas == sorted(gammas), fam
+        assert gammas[1] == pytest.approx(r["gamma"])
+        assert all(z["class_best_response"] > 0 and z["energy_ratio"] > 0 for z in rows), fam
+    assert (out / "frontier.png").stat().st_size > 0
+    assert "## The designer's frontier" in (out / "report.md").read_text()
+    assert r["nonlinear"] == {}                  # the consensus network has no nonlinear model

@@ -311,10 +311,12 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
     -------
     dict: ``designs`` (name -> dict of numbers: ``reduced_arrl_K_error``, ``reduced_arrl_K_error_single``,
     ``eavesdropper_error``, ``eavesdropper_error_single``, ``eavesdropper_B_error``, ``attack_detected``,
-    ``detection_time_s``, ``residual_energy``, ``detector_threshold``, ``attack_damage``,
-    ``attack_damage_predicted``, ``hidden_energy``, ``detection_probability``, ``false_alarm_rate``,
-    ``sup_norm_F``, ``iss_ratio``, ``iss_margin``, ``iss_respected``, ``state_max``, ``state_bound_margin``,
-    ``max_abs_angle_rad``, ...), ``state_bound`` (:func:`iss_state_bound`), ``setup`` (the numbers used) and
+    ``detection_time_s`` (seconds after the attack start, None if never), ``residual_energy``, ``detector_threshold``,
+    ``attack_damage`` (``int z'Q z`` on the plant over the horizon), ``attack_damage_predicted`` (the same of the
+    attacker's model state ``x~``: what its model predicts), ``attack_damage_predicted_window`` (its model's
+    ``lambda_max(H_D)`` times the energy, the whole window), ``hidden_energy``, ``detection_probability``,
+    ``false_alarm_rate`` (with ``n_noise_runs``), ``sup_norm_F``, ``iss_ratio``, ``iss_margin``, ``iss_respected``,
+    ``state_max``, ``state_bound_margin``, ``max_abs_state`` (per state, both runs), ...), ``state_bound`` (:func:`iss_state_bound`), ``setup`` (the numbers used) and
     ``_objects`` (tensors: ``t``, ``z_plus`` (D, S+1, n) the ``+u0`` explorations, ``K`` and ``models`` per design
     (the learned gain from the pair or None, the eavesdropper's :class:`~arrl_torch.identify.IdentifiedModel`),
     ``attack`` (the attack runs' times, states, residual energies, threshold))
@@ -461,7 +463,9 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
             r["residual_energy"] = float(stat[j, -1])
             r["detector_threshold"] = thr
             r["attack_damage"] = trap(torch.einsum("ti,ij,tj->t", run.x[j], P.Q, run.x[j]))
-            r["attack_damage_predicted"] = float(lam[j, -1]) * attack_energy
+            # what the attacker's model predicts: with x_free = 0 and a covert attack, x = x~
+            r["attack_damage_predicted"] = trap(torch.einsum("ti,ij,tj->t", run.x_tilde[j], P.Q, run.x_tilde[j]))
+            r["attack_damage_predicted_window"] = float(lam[j, -1]) * attack_energy
             r["hidden_energy"] = trap((run.x_tilde[j] ** 2).sum(-1))
             r["attack_max_abs_state"] = run.x[j].abs().amax(0).tolist()
             if n_noise_runs:
