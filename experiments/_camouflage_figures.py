@@ -178,6 +178,12 @@ def figures(out_dir, P, cams, objs, hist, game, stack=None, front=None) -> dict:
     return figs.captions
 
 
+def _headroom(ax, factor: float = 30.0) -> None:
+    """Room above the tallest bar of a log axis for the legend."""
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo, hi * factor)
+
+
 def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
     """The designs on the nonlinear grid (``results.json`` key ``nonlinear``); ``{}`` when there is none."""
     if not nonlin:
@@ -198,9 +204,11 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
                 ax[0].annotate("learner stopped", (xs[i] + (k - 0.5) * w, 0.03), xycoords=("data", "axes fraction"),
                                ha="center", va="bottom", fontsize=7, rotation=90)
     ax[0].set_yscale("log")
+    ref = nonlin.get("reference", "the LQR gain of the linearisation").split(" on the")[0]
     ax[0].set(ylabel=r"reduced ARRL gain error $\|K - K^*\|_F / \|K^*\|_F$ " + DIMENSIONLESS,
-              title="learner on the nonlinear grid\n(K* = control.lqr on the linearisation)")
-    ax[0].legend(loc="best")
+              title=f"learner on the nonlinear grid\n(K* from {ref} on the linearisation)")
+    _headroom(ax[0])
+    ax[0].legend(loc="upper center", ncol=2, fontsize=6.5)
     lin = nonlin.get("linear", {})
     for k, (vals, lab) in enumerate((([rows[d]["eavesdropper_error"] for d in names], "nonlinear record (pair)"),
                                      ([rows[d]["eavesdropper_error_single"] for d in names], "nonlinear record (+u0)"),
@@ -210,7 +218,8 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
                   color=f"C{k + 2}")
     ax[1].set_yscale("log")
     ax[1].set(ylabel=ID_ERROR, title="the LS eavesdropper's model error")
-    ax[1].legend(loc="best")
+    _headroom(ax[1])
+    ax[1].legend(loc="upper center", ncol=2, fontsize=6.5)
     att = objs.get("attack") or {}
     if att:
         t = att["t"].numpy()

@@ -270,7 +270,9 @@ def _nonlinear_section(P, payload) -> list:
             f"false-alarm probability {s['false_alarm']:g} per run)" if s["n_noise_runs"] else
             " (no noise study in this configuration)")
          + ". ISS: `ratio` is max ||psi(t)|| / (gamma ||z(t)||) over every RK4 stage of both runs (the bound holds "
-           "when <= 1; margin = 1 - ratio).", "",
+           "when <= 1; margin = 1 - ratio). The designs are the study's six (`none` the reference); the Stackelberg "
+           "secret distribution is not among them (its draws are built inside the certified study and not returned "
+           "to this one).", "",
          "| design | K err (pair) | K err (single) | eavesdropper err (pair / single / linear study) | attack detected "
          "| detection time (s) | residual energy | damage on the grid / predicted by its model | P(detect) | "
          "false alarm | ISS ratio | ISS margin |",

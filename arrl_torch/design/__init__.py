@@ -10,6 +10,8 @@
   response), and :func:`learned_damage`, the learned attackers against it.
 * :mod:`~arrl_torch.design.stackelberg`: :func:`play_stackelberg`, the designer's secret against the class
   best response, with the exploitability gap per round.
+* :mod:`~arrl_torch.design.nonlinear`: :func:`assess_nonlinear`, designs made on a linearisation run on the
+  nonlinear plant (antithetic-pair learning and eavesdropping, the attack on the plant, the ISS check).
 
 The families of ``F(t)`` live in :mod:`arrl_torch.signals` and are re-exported here. The case studies'
 problems are built next to their plants: :func:`arrl_torch.systems.consensus.consensus_design_problem`,
@@ -31,3 +33,8 @@ __all__ = ["exploration_grid", "schatten_norm", "smooth_max", "NormalizedCamoufl
            "SMOOTH_MAX_P", "SecretCamouflage", "CertifiedDamage", "certified_damage", "learned_damage", "sign_secret",
            "ModelFreeBound", "model_free_bound",
            "play_stackelberg", "StackelbergResult", "secret_builder"]
+
+# The designs on a nonlinear plant (docs/theory.md, section 12): :func:`assess_nonlinear`.
+from .nonlinear import antithetic_data, assess_nonlinear  # noqa: E402
+
+__all__ += ["assess_nonlinear", "antithetic_data"]
