@@ -233,13 +233,15 @@ def _frontier_section(payload) -> list:
     what = (payload.get("frontier_config") or {}).get("quantity", "certified")
     key = "certified" if what == "certified" else "class_best_response"
     secs = payload.get("timings", {}).get("frontier_seconds")
+    cpu = payload.get("timings", {}).get("frontier_cpu_seconds")
     desc = ("certified covert damage (the model-free bound of docs/theory.md, section 14)" if key == "certified" else
             "class best-response damage (docs/theory.md, section 14, (14.2); --quick does not compute the model-free "
             "bound, which costs seconds per point)")
     L = ["## The designer's frontier", "",
          f"The {desc} of a two-draw secret per family (random constants +-C, one seeded time part of the family), "
          "against the ISS budget gamma and the exploration energy E/E_none it costs"
-         + (f"; computed in {secs:.1f} s." if secs is not None else "."), "",
+         + (f"; computed in {secs:.1f} s wall" + (f", {cpu:.1f} s CPU." if cpu is not None else ".")
+            if secs is not None else "."), "",
          "| family | " + " | ".join(f"gamma {b:.4g}: damage / E/E_none" for b in budgets) + " |",
          "|---|" + "---|" * len(budgets)]
     for f in fams:

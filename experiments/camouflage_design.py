@@ -329,10 +329,10 @@ def nonlinear_config(quick: bool) -> dict:
     accuracy), the whole attack window at 0.01 s with 2 substeps, 200 noisy runs of the chi-square test. Quick (a
     smoke run of about 3 s of CPU: the nonlinear grid costs about 1 ms per RK4 stage): 3 s of exploration at 2
     substeps (the probe's 200 rad/s top sine is then resolved with omega h = 1: the learned gain is tens of
-    percent off; at 2.5 s the learner stops), no single-run learning, the first 2 s of the attack window at 0.05 s,
+    percent off; at 2.5 s the learner stops), no single-run learning, the first second of the attack window at 0.05 s,
     no noise study."""
     if quick:
-        return dict(n_samples=300, substeps=2, attack_dt=0.05, attack_substeps=1, attack_horizon=2.0, single=False,
+        return dict(n_samples=300, substeps=2, attack_dt=0.05, attack_substeps=1, attack_horizon=1.0, single=False,
                     n_t_bound=500, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=0, false_alarm=0.01)
     return dict(n_samples=None, substeps=20, attack_dt=0.01, attack_substeps=2, attack_horizon=None, single=True,
                 n_t_bound=2000, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=200, false_alarm=0.01)
@@ -522,9 +522,9 @@ def main(argv=None):
     checks["learned_below_certified"], game_check = certified_checks(P, cert)
     found["learned_below_certified"] = checks["learned_below_certified"]["passed"]
     found["stackelberg_gap_below_1pct"] = game_check["passed"]
-    t_front = time.perf_counter()
+    t_front, c_front = time.perf_counter(), time.process_time()
     front, front_what = designer_frontier(P, ccfg, args.quick, args.seed, log)
-    t_front = time.perf_counter() - t_front
+    t_front, c_front = time.perf_counter() - t_front, time.process_time() - c_front
     nonlin, nonlin_objs = nonlinear_study(P, cams, results, args.quick, args.seed, log)
     total = time.perf_counter() - t_total
     hist = dict(constant=opt["constant"].history, optimized_id=opt["optimized_id"].history, game=game.log)
@@ -538,7 +538,8 @@ def main(argv=None):
                    stackelberg={sysname: cert["stackelberg"]}, certified_details={sysname: cert["certified_details"]},
                    stackelberg_check=game_check, frontier=front, certified_config=ccfg, frontier_config=front_what,
                    nonlinear=nonlin,
-                   timings=dict(total_seconds=total, frontier_seconds=t_front, nonlinear_seconds=nonlin.get("seconds"),
+                   timings=dict(total_seconds=total, frontier_seconds=t_front, frontier_cpu_seconds=c_front,
+                                nonlinear_seconds=nonlin.get("seconds"), nonlinear_cpu_seconds=nonlin.get("cpu_seconds"),
                                 **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())
     write_json(out / "results.json", payload)
     write_report(out / "report.md", report(P, payload, captions))
