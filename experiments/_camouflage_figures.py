@@ -145,19 +145,24 @@ def _stackelberg(figs, stack):
 
 
 def _frontier(figs, front):
+    certified = any(z["certified"] is not None for rows in front.values() for z in rows)
+    key = "certified" if certified else "class_best_response"
+    what = "certified (model-free) damage" if certified else "class best-response damage"
     fig, ax = figs.new(1, 2, figsize=(11, 4))
     for k, (fam, rows) in enumerate(front.items()):
         mk = MARKERS[k % len(MARKERS)]
-        ax[0].plot([z["gamma"] for z in rows], [z["certified"] for z in rows], marker=mk, label=fam)
-        ax[1].plot([z["energy_ratio"] for z in rows], [z["certified"] for z in rows], marker=mk, label=fam)
-    ax[0].set(xlabel=r"ISS budget $\gamma$ (same unit as $F$)", ylabel=DAMAGE, title="certified damage vs budget")
+        y = [np.nan if z[key] is None else z[key] for z in rows]
+        ax[0].plot([z["gamma"] for z in rows], y, marker=mk, label=fam)
+        ax[1].plot([z["energy_ratio"] for z in rows], y, marker=mk, label=fam)
+    ax[0].set(xlabel=r"ISS budget $\gamma$ (same unit as $F$)", ylabel=DAMAGE, title=f"{what} vs budget")
     ax[1].set(xlabel=r"exploration energy $E / E_{none}$ " + DIMENSIONLESS, ylabel=DAMAGE,
-              title="certified damage vs exploration energy")
+              title=f"{what} vs exploration energy")
     for a in ax:
         a.legend(title="family")
-    return figs.save(fig, "frontier.png", "the designer's frontier: certified covert damage of a two-draw secret "
+    return figs.save(fig, "frontier.png", f"the designer's frontier: {what} of a two-draw secret "
                      "(random constants +-C, one seeded time part per family) "
-                     "against the budget gamma and the exploration energy, per family")
+                     "against the budget gamma and the exploration energy, per family"
+                     + ("" if certified else " (--quick: the class best response, not the model-free bound)"))
 
 
 def figures(out_dir, P, cams, objs, hist, game, stack=None, front=None) -> dict:
@@ -170,4 +175,77 @@ def figures(out_dir, P, cams, objs, hist, game, stack=None, front=None) -> dict:
     _objectives(figs, hist, game)
     _traces(figs, P, cams)
     _attack(figs, P, objs)
+    return figs.captions
+
+
+def _headroom(ax, factor: float = 30.0) -> None:
+    """Room above the tallest bar of a log axis for the legend."""
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo, hi * factor)
+
+
+def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
+    """The designs on the nonlinear grid (``results.json`` key ``nonlinear``); ``{}`` when there is none."""
+    if not nonlin:
+        return {}
+    figs = Figures(out_dir)
+    rows = nonlin["designs"]
+    names = list(rows)
+    xs = np.arange(len(names))
+    fig, ax = figs.new(1, 4, figsize=(19, 4.4))
+    w = 0.38
+    for k, (key, lab) in enumerate((("reduced_arrl_K_error", "antithetic pair (+u0, -u0)"),
+                                    ("reduced_arrl_K_error_single", "one exploration (+u0)"))):
+        v = [rows[d][key] for d in names]
+        ax[0].bar(xs + (k - 0.5) * w, [np.nan if z is None else z for z in v], w, label=lab, color=f"C{k}")
+        fails = [rows[d].get(key.replace("K_error", "failure")) for d in names]
+        for i, z in enumerate(v):
+            if z is None and fails[i]:
+                ax[0].annotate("learner stopped", (xs[i] + (k - 0.5) * w, 0.03), xycoords=("data", "axes fraction"),
+                               ha="center", va="bottom", fontsize=7, rotation=90)
+    ax[0].set_yscale("log")
+    ref = nonlin.get("reference", "the LQR gain of the linearisation").split(" on the")[0]
+    ax[0].set(ylabel=r"reduced ARRL gain error $\|K - K^*\|_F / \|K^*\|_F$ " + DIMENSIONLESS,
+              title=f"learner on the nonlinear grid\n(K* from {ref} on the linearisation)")
+    _headroom(ax[0])
+    ax[0].legend(loc="upper center", ncol=2, fontsize=6.5)
+    lin = nonlin.get("linear", {})
+    for k, (vals, lab) in enumerate((([rows[d]["eavesdropper_error"] for d in names], "nonlinear record (pair)"),
+                                     ([rows[d]["eavesdropper_error_single"] for d in names], "nonlinear record (+u0)"),
+                                     ([lin.get(d, {}).get("attacker_id_error_ls", np.nan) for d in names],
+                                      "linearised model (design study)"))):
+        ax[1].bar(xs + (k - 1) * 0.27, [np.nan if v is None else max(v, 1e-16) for v in vals], 0.27, label=lab,
+                  color=f"C{k + 2}")
+    ax[1].set_yscale("log")
+    ax[1].set(ylabel=ID_ERROR, title="the LS eavesdropper's model error")
+    _headroom(ax[1])
+    ax[1].legend(loc="upper center", ncol=2, fontsize=6.5)
+    att = objs.get("attack") or {}
+    if att:
+        t = att["t"].numpy()
+        for j, d in enumerate(att["names"]):
+            c, ls, mk = STYLE.get(d, ("k", "-", None))
+            ax[2].semilogy(t, positive(att["residual_energy"][j]), color=c, ls=ls, label=d)
+        ax[2].axhline(att["threshold"], color="k", ls="--", lw=0.8,
+                      label=rf"threshold $\varepsilon E_a$ = {att['threshold']:.3g}")
+    ax[2].set(xlabel="time since the attack start (s)",
+              ylabel=r"residual energy $\int_0^t \|r\|_2^2\,d\tau$ (state units$^2$ s)",
+              title=f"covert attack on the nonlinear grid (energy {nonlin['setup']['attack_energy']:g})")
+    ax[2].legend(loc="lower right", ncol=2)
+    ax[3].bar(xs - 0.2, [rows[d]["iss_ratio"] for d in names], 0.4, color="C1",
+              label=r"$\max_t \|\psi(t)\|_2 / (\gamma \|z(t)\|_2)$ on the trajectory")
+    ax[3].bar(xs + 0.2, [rows[d]["sup_norm_F"] / P.gamma for d in names], 0.4, color="C0",
+              label=r"$\max_t \|F(t)\|_2 / \gamma$ on the RK4 stages")
+    ax[3].axhline(1.0, color="k", ls="--", lw=1, label=rf"ISS bound $\gamma$ = {P.gamma:.4g}")
+    ax[3].set(ylabel=r"ratio to the ISS bound " + DIMENSIONLESS, title="ISS bound on the nonlinear trajectories")
+    ax[3].set_ylim(0, 1.35)
+    ax[3].legend(loc="upper left", fontsize=6.5)
+    for a in (ax[0], ax[1], ax[3]):
+        a.set_xticks(xs)
+        a.set_xticklabels(names, rotation=30, ha="right")
+        a.set_xlabel("design")
+    figs.save(fig, "nonlinear.png", "the designs on the nonlinear Kundur grid: the reduced ARRL's gain error (antithetic "
+              "pair and one exploration), the LS eavesdropper's error from the nonlinear record against the "
+              "linearised study's, the residual energy of each eavesdropper's covert attack run on the nonlinear "
+              "grid against the detector threshold, and the ISS ratio on the nonlinear trajectories")
     return figs.captions

@@ -38,7 +38,7 @@ from types import SimpleNamespace
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _camouflage_figures import figures  # noqa: E402
+from _camouflage_figures import figures, nonlinear_figure  # noqa: E402
 from _camouflage_report import report  # noqa: E402
 from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noqa: E402
 from _camouflage_certified import cert_config, certified_checks, frontier, run_certified  # noqa: E402
@@ -52,6 +52,7 @@ from arrl_torch.identify import AwareIdentifier  # noqa: E402
 from arrl_torch.metrics import relative_error  # noqa: E402
 from arrl_torch.design import (ConstantCamouflage, DesignProblem, FourierCamouflage, MLPCamouflage,  # noqa: E402
                                PiecewiseLinearCamouflage, assess_design, mlp_init, optimize, play_game)
+from arrl_torch.design.nonlinear import assess_nonlinear  # noqa: E402
 from arrl_torch.signals import paper_f  # noqa: E402
 from arrl_torch.systems import consensus_design_problem, kundur_design_problem  # noqa: E402
 
@@ -320,6 +321,134 @@ def acceptance(P, results, game) -> tuple:
     return found, checks
 
 
+# ----------------------------------------------------------------------------------------------- nonlinear grid
+def nonlinear_config(quick: bool) -> dict:
+    """The assessment of the designs on the nonlinear grid (arrl_torch.design.nonlinear.assess_nonlinear).
+
+    Full: the designs' own exploration (800 samples, 8 s) at 20 RK4 substeps (the linear study's evaluation
+    accuracy), the whole attack window at 0.01 s with 2 substeps, 200 noisy runs of the chi-square test. Quick (a
+    smoke run of about 3 s of CPU: the nonlinear grid costs about 1 ms per RK4 stage): 3 s of exploration at 2
+    substeps (the probe's 200 rad/s top sine is then resolved with omega h = 1: the learned gain is tens of
+    percent off; at 2.5 s the learner stops), no single-run learning, the first second of the attack window at 0.05 s,
+    no noise study."""
+    if quick:
+        return dict(n_samples=300, substeps=2, attack_dt=0.05, attack_substeps=1, attack_horizon=1.0, single=False,
+                    n_t_bound=500, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=0, false_alarm=0.01)
+    return dict(n_samples=None, substeps=20, attack_dt=0.01, attack_substeps=2, attack_horizon=None, single=True,
+                n_t_bound=2000, attack_energy=1e-3, noise_level=1e-3, n_noise_runs=200, false_alarm=0.01)
+
+
+def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict, dict]:
+    """The designs on the nonlinear Kundur grid (``results.json`` key ``nonlinear``); ``({}, {})`` on the
+    consensus network (it has no nonlinear model). Returns ``(entry, figure objects)``."""
+    if P.K_explore is None:
+        return {}, {}
+    import warnings
+    from arrl_torch.errors import AccuracyWarning, ConditioningWarning
+    from arrl_torch.systems.kundur import KundurGrid
+    ncfg = nonlinear_config(quick)
+    log("nonlinear grid: the designs explored with an antithetic probe pair, learned, eavesdropped, attacked")
+    t0, c0 = time.perf_counter(), time.process_time()
+    K_ref, ref = reference_gain(P, quick)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConditioningWarning)
+        warnings.simplefilter("always", AccuracyWarning)
+        out = assess_nonlinear(KundurGrid(), P, {k: cams[k] for k in DESIGNS}, seed=seed, on_violation="flag",
+                               K_reference=K_ref, **ncfg)
+    objs = out.pop("_objects")
+    out["learner_warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught
+                                      if issubclass(w.category, (ConditioningWarning, AccuracyWarning))})
+    out["config"] = ncfg
+    out["reference"] = ref
+    out["linear"] = {k: dict(attacker_id_error_ls=results[k]["attacker_id_error_ls"],
+                             arrl_rel_error=results[k]["arrl_rel_error"],
+                             detection_time=results[k]["detection_time"]) for k in DESIGNS}
+    out["seconds"], out["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
+    for k, r in out["designs"].items():
+        log(f"  {k:15s} K err {_g(r['reduced_arrl_K_error'])} (single run {_g(r['reduced_arrl_K_error_single'])})  "
+            f"eavesdropper {r['eavesdropper_error']:.4g} (linear study {results[k]['attacker_id_error_ls']:.4g})  "
+            f"detected {r['attack_detected']} at {_g(r['detection_time_s'])} s  ISS margin {r['iss_margin']:.4f}")
+    return out, objs
+
+
+def reference_gain(P, quick: bool) -> tuple[torch.Tensor, str]:
+    """The LQR gain of the linearisation from outside the package: control.lqr (full run), or scipy's Riccati
+    solver in --quick (importing python-control costs about 2 s of CPU); ``(K, what)``."""
+    A, B, Q, R = (M.detach().cpu().numpy() for M in (P.A, P.B, P.Q, P.R))
+    if quick:
+        import numpy as np
+        import scipy.linalg
+        X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        return torch.as_tensor(np.linalg.solve(R, B.T @ X), **DT64), "scipy.linalg.solve_continuous_are on the linearisation"
+    import control
+    return torch.as_tensor(control.lqr(A, B, Q, R)[0], **DT64), "control.lqr on the linearisation"
+
+
+def _g(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+QUICK_FRONTIER = (0.5, 1.0, 2.0)       # --quick: budgets as multiples of gamma
+
+
+class _TimePart:
+    """The raw values of a family, ``(m, n)`` / ``(T, m, n)``: the shared time part of a SecretCamouflage."""
+
+    def __init__(self, fc, m, n):
+        self.fc, self.m, self.n = fc, m, n
+
+    def raw(self, t):
+        return self.fc.raw(t).reshape(self.m, self.n)
+
+    def raw_grid(self, t_grid):
+        return self.fc.raw_grid(t_grid).reshape(t_grid.shape[0], self.m, self.n)
+
+
+def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict, dict]:
+    """The designer's frontier: damage per family against the budget gamma and the exploration energy.
+
+    Full run: the certified (model-free) damage of ``frontier`` (experiments/_camouflage_certified.py) at the
+    budgets of ``cert_config``. --quick (or a configuration without budgets on the grid): the same two-draw secrets
+    per family at three budgets with the class best response (``certified_damage(model_free=False)``, no ascent) in
+    place of the model-free bound, which costs seconds per point; not on the grid in --quick (0.7 s of CPU per point
+    there). Returns ``(rows per family, what was computed)``.
+    """
+    if ccfg.get("frontier") and not quick:
+        return frontier(P, ccfg, coupling_mask(P), seed, log), dict(budgets=list(ccfg["frontier"]),
+                                                                     quantity="certified")
+    if P.K_explore is not None:
+        return {}, dict(budgets=[], quantity=None)
+    from arrl_torch.design.certified import SecretCamouflage, certified_damage
+    log("frontier (quick): class best response against gamma per family")
+    mask = coupling_mask(P)
+    tg = P.t_grid()
+    m, n = P.m, P.n
+    g = torch.Generator().manual_seed(seed + 11)           # the draws of the full run's frontier
+    C = torch.randn(1, m, n, generator=g, **DT64) * mask
+    kwf = dict(t0=P.t0, T_window=P.T_explore)
+    coef = torch.randn(1, m, n, 7, generator=g, **DT64) * mask[..., None]
+    coef[..., 0] = 0
+    parts = {"constant": None, "fourier": FourierCamouflage(coef, 1.0, tg, **kwf),
+             "piecewise_linear": PiecewiseLinearCamouflage(torch.randn(1, 9, m, n, generator=g, **DT64) * mask, 1.0,
+                                                           tg, **kwf),
+             "mlp": MLPCamouflage(mlp_init(m, n, seed=seed + 11), m, n, 1.0, tg, **kwf)}
+    out = {}
+    for fam, fc in parts.items():
+        tp = None if fc is None else _TimePart(fc, m, n)
+        rows = []
+        for k in QUICK_FRONTIER:
+            sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * P.gamma, tg, exact=True)
+            with torch.no_grad():
+                cert = certified_damage(P, sec.secrets, steps=0, attack_dt=ccfg.get("attack_dt"), model_free=False)
+                _, _, data = P.explore(sec)
+            er = float(P.constraints(data).energy_ratio.mean())
+            rows.append(dict(gamma=k * P.gamma, certified=None, class_best_response=cert.best_response,
+                             energy_ratio=er, unresolved_reason=None))
+            log(f"  {fam:17s} gamma {k * P.gamma:.4g}  class best response {cert.best_response:.4g}  E/E0 {er:.3f}")
+        out[fam] = rows
+    return out, dict(budgets=list(QUICK_FRONTIER), quantity="class_best_response")
+
+
 # ----------------------------------------------------------------------------------------------- main
 def parse_args(argv=None):
     p = make_parser(__doc__.splitlines()[0], default_out="results/camouflage")
@@ -393,18 +522,25 @@ def main(argv=None):
     checks["learned_below_certified"], game_check = certified_checks(P, cert)
     found["learned_below_certified"] = checks["learned_below_certified"]["passed"]
     found["stackelberg_gap_below_1pct"] = game_check["passed"]
-    front = frontier(P, ccfg, coupling_mask(P), args.seed, log)
+    t_front, c_front = time.perf_counter(), time.process_time()
+    front, front_what = designer_frontier(P, ccfg, args.quick, args.seed, log)
+    t_front, c_front = time.perf_counter() - t_front, time.process_time() - c_front
+    nonlin, nonlin_objs = nonlinear_study(P, cams, results, args.quick, args.seed, log)
     total = time.perf_counter() - t_total
     hist = dict(constant=opt["constant"].history, optimized_id=opt["optimized_id"].history, game=game.log)
     captions = figures(out, P, cams, objs, hist, game, cert["stackelberg"], front)
+    captions.update(nonlinear_figure(out, P, nonlin, nonlin_objs))
     payload = dict(system=P.name, gamma=P.gamma, eps=P.eps, quick=args.quick, config=cfg,
                    setup={k: getattr(P, k) for k in SETUP_FIELDS} | dict(substeps_opt=P.substeps),
                    designs=results, acceptance=found, acceptance_checks=checks, smarter_identifiers=smarter,
                    families=families, histories=hist, game_settled=game.settled, game_start=game_start,
                    certified={sysname: cert["certified"]}, learned_damage={sysname: cert["learned_damage"]},
                    stackelberg={sysname: cert["stackelberg"]}, certified_details={sysname: cert["certified_details"]},
-                   stackelberg_check=game_check, frontier=front, certified_config=ccfg,
-                   timings=dict(total_seconds=total, **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())
+                   stackelberg_check=game_check, frontier=front, certified_config=ccfg, frontier_config=front_what,
+                   nonlinear=nonlin,
+                   timings=dict(total_seconds=total, frontier_seconds=t_front, frontier_cpu_seconds=c_front,
+                                nonlinear_seconds=nonlin.get("seconds"), nonlinear_cpu_seconds=nonlin.get("cpu_seconds"),
+                                **{k: v.seconds for k, v in opt.items()}), figures=list(captions), provenance=provenance())
     write_json(out / "results.json", payload)
     write_report(out / "report.md", report(P, payload, captions))
     log(f"done in {total:.1f} s -> {out}")
