@@ -348,6 +348,9 @@ def simulate(system, x0, *, dt: float = 0.01, n_samples: int = 200, substeps: Op
             raise ShapeError(f"process_noise: expected shape (*batch, {n_samples * substeps}, {n}), "
                              f"got {tuple(process_noise.shape)}")
         check_finite(process_noise, "process_noise", core=2)
+    if _TILED and _shared_maps(system, K, camouflage):
+        return _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt, n_samples, substeps,
+                           integrals, record_stages, omega)
     if _is_linear(system):
         return _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt, n_samples,
                                      substeps, integrals, record_stages, omega, inputs)
@@ -768,6 +771,428 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
         traj.Ixx, traj.Ixu, traj.Ix, traj.Iu = ex(Ixx, 2), ex(Ixu, 3), ex(Ix, 2), ex(Iu, 2)
         if camouflage is not None:
             traj.Ixpsi, traj.Ipsi = ex(Ixpsi, 3), ex(Ipsi, 2)
+    return traj
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Linear plants with maps shared by the batch: tiles of (samples x systems) (docs/theory.md, section 4)
+# --------------------------------------------------------------------------------------------------------------
+# When A, B, K and F(t) carry no batch dims (only x0, the probe or the noise do), the step maps of a block of
+# samples are built once and applied to every system; the batch is processed in tiles of about _TILE_SYSTEM_SAMPLES
+# (system, sample) pairs, so the stage values of a tile (40 x 18 doubles per pair for the consensus plant) stay in
+# the last-level cache while they are formed and contracted. Inside a tile the stage-wise operations run
+# step-major (one GEMM per step over the systems of the tile) and write into a buffer laid out system-major
+# (L, Bc, substeps, 4, n + 2m), where each (sample, system) pair is one (4 substeps) x (n + 2m) matrix: the
+# interval integrals of all pairs are then one batched product [w y, w]' Z with the stage weights folded in
+# (the symmetric products, x u', x psi' and the plain integrals at once). Sum-of-sines probes are formed on the
+# stage grid by angle addition as one batched product per tile (_SineTiles).
+
+_TILED = True
+_TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
+_TILE_SYSTEMS = 128                  # systems per tile, at most
+_SINE_TABLE = 16                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+
+
+def _shared_maps(system, K, camouflage) -> bool:
+    """Whether the tiled path applies: a LinearSystem whose A, B, K and F(t) carry no batch dims."""
+    if not _is_linear(system) or system.A.dim() != 2 or system.B.dim() != 2 or (K is not None and K.dim() != 2):
+        return False
+    if camouflage is None:
+        return True
+    F0 = camouflage(torch.as_tensor(0.0, dtype=system.A.dtype, device=system.A.device))
+    return isinstance(F0, torch.Tensor) and F0.dim() == 2
+
+
+class _SineTiles:
+    """A :class:`~arrl_torch.signals.SumOfSines` with parameters ``(Bt, m, k)`` on stage grids ``t_b + delta g``,
+    ``g < G <= G_max``, by angle addition: ``g = a J + r`` with anchors ``sin/cos(w t_b + phi + w J delta a)`` and a
+    table of ``cos/sin(w delta r)``, ``r < J``; a grid is one batched ``(A x 2k) (2k x J)`` product per (system,
+    channel). :meth:`chunk` builds the tables of a set of systems, :meth:`values` evaluates them on one grid."""
+
+    def __init__(self, amp, freq, phase, delta: float, G_max: int, J: int):
+        self.amp, self.freq, self.phase, self.delta, self.J = amp, freq, phase, delta, J
+        self.A_max = -(-G_max // J)
+
+    def chunk(self, b0: int, b1: int) -> None:
+        freq, J, delta = self.freq[b0:b1], self.J, self.delta
+        self.b = (b0, b1)
+        r = delta * torch.arange(J, dtype=freq.dtype, device=freq.device)
+        b = freq.unsqueeze(-1) * r                                             # (Bc, m, k, J)
+        self.table = torch.cat([torch.cos(b), torch.sin(b)], -2)                # (Bc, m, 2k, J)
+        a = (J * delta) * torch.arange(self.A_max, dtype=freq.dtype, device=freq.device)
+        c = freq.unsqueeze(-2) * a[:, None]                                    # (Bc, m, A, k)
+        self.cos_a, self.sin_a = torch.cos(c), torch.sin(c)
+
+    def values(self, t_b: float, G: int) -> torch.Tensor:
+        """``(Bc, m, G)``: the probe of the chunk's systems at ``t_b + delta g``, ``g < G``."""
+        b0, b1 = self.b
+        A = -(-G // self.J)
+        amp, freq, phase = self.amp[b0:b1], self.freq[b0:b1], self.phase[b0:b1]
+        th = freq * t_b + phase                                                # (Bc, m, k)
+        s, c = (amp * torch.sin(th)).unsqueeze(-2), (amp * torch.cos(th)).unsqueeze(-2)
+        ca, sa = self.cos_a[..., :A, :], self.sin_a[..., :A, :]
+        anchors = torch.cat([s * ca + c * sa, c * ca - s * sa], -1)             # (Bc, m, A, 2k)
+        Bc, m = anchors.shape[:2]
+        vals = torch.bmm(anchors.reshape(Bc * m, A, -1), self.table.reshape(Bc * m, -1, self.J))
+        return vals.reshape(Bc, m, A * self.J)[..., :G]
+
+
+class _BlockMaps:
+    """The RK4 maps of one block of ``L`` samples, shared by every system (step-major ``(L, sub, ...)``).
+
+    ``kind`` says how the camouflage enters: ``"none"``, ``"const"`` (``F0 : (m, n)``), ``"scalar"``
+    (``F(t) = f(t) F0``, ``f_stage : (L, sub, 4)``) or ``"general"`` (``F_stage : (L, sub, 4, m, n)``)."""
+
+    def __init__(self, Acl, B, camouflage, tg, h: float, L: int, sub: int):
+        from .signals.camouflage import ScalarCamouflage, paper_f
+        n, m = B.shape
+        self.F0 = self.f_stage = self.F_stage = None
+        if camouflage is None:
+            self.kind, Mg = "none", Acl.unsqueeze(0)
+        elif type(camouflage) is ScalarCamouflage and camouflage.f is paper_f:
+            fg = paper_f(tg)
+            self.kind, self.F0 = "scalar", camouflage.M
+            Mg = Acl + fg[:, None, None] * (B @ camouflage.M)
+            self.f_stage = _grid_stages(fg, L, sub)                                # (L, sub, 4)
+        else:
+            Fg = _on_grid(camouflage, tg, 2)                                      # (G, m, n)
+            if Fg.stride(-3) == 0:
+                self.kind, self.F0 = "const", Fg[0]
+                Mg = (Acl + B @ Fg[0]).unsqueeze(0)
+            else:
+                self.kind = "general"
+                Mg = Acl + torch.einsum("ij,tjk->tik", B, Fg)
+                self.F_stage = _grid_stages(Fg, L, sub)                             # (L, sub, 4, m, n)
+        if Mg.shape[0] == 1:
+            M0 = Mh = M1 = Mg.expand(L * sub, n, n)
+        else:
+            M0, Mh, M1 = Mg[0:-1:2], Mg[1::2], Mg[2::2]
+        P, _, Phi, _ = _affine_rk4_maps(M0, Mh, M1, None, None, None, h)           # (N, 4, n, n), (N, n, n)
+        self.PT = P[:, 1:].permute(0, 3, 1, 2).reshape(L, sub, n, 3 * n)           # y_{2,3,4} = x @ PT
+        self.MhT, self.M1T = Mh.transpose(-1, -2), M1.transpose(-1, -2)           # (N, n, n)
+        self.PhiT = Phi.transpose(-1, -2).reshape(L, sub, n, n)
+        Pc = Phi.reshape(L, sub, n, n)[:, 0]
+        for j in range(1, sub):
+            Pc = Phi.reshape(L, sub, n, n)[:, j] @ Pc
+        self.PcT = Pc.transpose(-1, -2)                                            # (L, n, n)
+
+
+def _grid_stages(v: torch.Tensor, L: int, sub: int) -> torch.Tensor:
+    """Values on the stage grid ``(2 L sub + 1, *d)`` at the RK4 stages ``(L, sub, 4, *d)``: stage ``i`` of step
+    ``k`` sits at grid index ``2k + (0, 1, 1, 2)[i]``."""
+    st = torch.stack([v[0:-1:2], v[1::2], v[1::2], v[2::2]], 1)                    # (N, 4, *d)
+    return st.reshape(L, sub, 4, *v.shape[1:])
+
+
+def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, dt: float, n_samples: int,
+                    substeps: int, integrals: bool, record_stages: bool, batch: tuple):
+    """:func:`simulate` of a LinearSystem whose maps carry no batch dims, in tiles of (samples x systems).
+
+    Returns a dict of ``(Bt, ...)`` tensors (``Bt`` the flattened ``batch``): ``X : (Bt, S+1, n)``, ``U0`` the
+    probe at the samples (or None), the integrals ``Ixx .. Ipsi`` and the stage record ``rx, ru, rpsi`` (or None)."""
+    from .signals.probes import SumOfSines
+    A, B = system.A, system.B
+    n, m = B.shape
+    dtype, device = A.dtype, A.device
+    S, sub, h = n_samples, substeps, dt / substeps
+    Bt = math.prod(batch)
+    Acl = A if K is None else A - B @ K
+    grad = torch.is_grad_enabled() and any(
+        isinstance(v, torch.Tensor) and v.requires_grad
+        for v in (A, B, K, x0, process_noise, getattr(probe, "amplitude", None), getattr(probe, "freq", None),
+                  getattr(probe, "phase", None), getattr(camouflage, "M", None)))
+    Bc = min(Bt, _TILE_SYSTEMS)
+    L = max(1, min(S, _TILE_SYSTEM_SAMPLES // Bc))
+    Gt = 2 * S * sub + 1
+    x = x0.expand(*batch, n).reshape(Bt, n)
+    noise = None if process_noise is None else process_noise.expand(*batch, S * sub, n).reshape(Bt, S * sub, n)
+    sines = u0_all = None
+    if type(probe) is SumOfSines:
+        shape = torch.broadcast_shapes(probe.amplitude.shape, probe.freq.shape, probe.phase.shape)[-2:]
+        amp, freq, phase = (v.expand(*batch, *shape).reshape(Bt, *shape)
+                            for v in (probe.amplitude, probe.freq, probe.phase))
+        sines = _SineTiles(amp, freq, phase, h / 2, 2 * L * sub + 1, _SINE_TABLE)
+    elif probe is not None:
+        tg_all = t0 + (h / 2) * torch.arange(Gt, dtype=dtype, device=device)
+        u0_all = _on_grid(probe, tg_all, 1).expand(*batch, Gt, m).reshape(Bt, Gt, m).transpose(1, 2)  # (Bt, m, Gt)
+    blocks = []
+    for s0 in range(0, S, L):
+        Lb = min(L, S - s0)
+        tg = t0 + s0 * dt + (h / 2) * torch.arange(2 * Lb * sub + 1, dtype=dtype, device=device)
+        blocks.append((s0, Lb, _BlockMaps(Acl, B, camouflage, tg, h, Lb, sub)))
+    # autograd needs the functional forms (no out=, no writes into buffers) when anything carries a gradient
+    grad = grad or (torch.is_grad_enabled() and any(
+        isinstance(v, torch.Tensor) and v.requires_grad
+        for _, _, mp in blocks for v in (mp.PT, mp.F0, mp.f_stage, mp.F_stage))) or (
+        u0_all is not None and u0_all.requires_grad)
+    W4 = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
+    a_idx, b_idx = sym_pairs(n, device)
+    out = _TileOutputs(grad, Bt)
+    for b0 in range(0, Bt, Bc):
+        b1 = min(Bt, b0 + Bc)
+        nb = b1 - b0
+        if sines is not None:
+            sines.chunk(b0, b1)
+        xb = x[b0:b1]
+        for s0, Lb, maps in blocks:
+            N, G, g0 = Lb * sub, 2 * Lb * sub + 1, 2 * s0 * sub
+            if sines is not None:
+                u0w = sines.values(t0 + s0 * dt, G)                                       # (nb, m, G)
+            else:
+                u0w = None if u0_all is None else u0_all[b0:b1, :, g0:g0 + G]
+            bg = None if u0w is None else torch.matmul(u0w.permute(2, 0, 1), B.transpose(0, 1))   # (G, nb, n)
+            if u0w is not None:
+                out.put("U0", b0, s0, u0w[:, :, 0:-1:2 * sub].transpose(1, 2), S + 1)
+            wn = None if noise is None else noise[b0:b1, s0 * sub:s0 * sub + N].transpose(0, 1)   # (N, nb, n)
+            xs, x_next, q = _tile_states(maps, xb, bg, wn, h, Lb, sub)
+            out.put("X", b0, s0, xs[:, 0].transpose(0, 1), S + 1)                             # (nb, L, n)
+            xb = x_next
+            if not (integrals or record_stages):
+                continue
+            Z = _tile_stage_buffer(maps, xs, q, u0w, Lb, sub, grad)                        # (L, nb, sub, 4, n [+ m])
+            y = Z.permute(0, 2, 3, 1, 4)[..., :n]                                          # (L, sub, 4, nb, n)
+            if record_stages or maps.kind == "general":
+                Zg = _tile_stage_values(maps, y, u0w, K, Lb, sub, n, m)                    # (L, nb, sub, 4, d)
+                if record_stages:
+                    out.put("rx", b0, s0, Zg[..., :n].transpose(0, 1), S)
+                    out.put("ru", b0, s0, Zg[..., n:n + m].transpose(0, 1), S)
+                    if camouflage is not None:
+                        out.put("rpsi", b0, s0, Zg[..., n + m:].transpose(0, 1), S)
+            if not integrals:
+                continue
+            if maps.kind == "general":
+                ints = _tile_integrals_general(Zg, W4, n, m)
+            else:
+                ints = _tile_integrals(maps, Z, u0w is not None, K, W4, n, m, grad)
+            for key, v in zip(("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"), ints):
+                if v is not None:
+                    out.put(key, b0, s0, (v[..., a_idx, b_idx] if key == "Ixx" else v).transpose(0, 1), S)
+        out.put("X", b0, S, xb.unsqueeze(1), S + 1)
+        if sines is not None:
+            out.put("U0", b0, S, sines.values(t0 + S * dt, 1).transpose(1, 2), S + 1)
+        elif u0_all is not None:
+            out.put("U0", b0, S, u0_all[b0:b1, :, -1:].transpose(1, 2), S + 1)
+    return {k: out.join(k) for k in ("X", "U0", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi", "rx", "ru", "rpsi")}
+
+
+class _TileOutputs:
+    """Tiles ``(nb, L, ...)`` of per-sample outputs at (system ``b0``, sample ``s0``), joined into ``(Bt, S, ...)``.
+    Without autograd each tile is written into an output allocated at its first tile; with autograd the tiles
+    are kept and concatenated at the end (a copy into a slice of one output would copy the whole gradient in
+    the backward pass, once per tile)."""
+
+    def __init__(self, grad: bool, Bt: int):
+        self.grad, self.Bt, self.parts, self.out = grad, Bt, {}, {}
+
+    def put(self, key: str, b0: int, s0: int, v: torch.Tensor, total: int) -> None:
+        if self.grad:
+            self.parts.setdefault(key, {}).setdefault(b0, []).append(v)
+            return
+        o = self.out.get(key)
+        if o is None:
+            o = self.out[key] = v.new_empty(self.Bt, total, *v.shape[2:])
+        o[b0:b0 + v.shape[0], s0:s0 + v.shape[1]].copy_(v)
+
+    def join(self, key: str):
+        if not self.grad:
+            return self.out.get(key)
+        if key not in self.parts:
+            return None
+        chunks = self.parts[key]
+        return torch.cat([torch.cat(chunks[b0], 1) for b0 in sorted(chunks)], 0)
+
+
+def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
+    """States at the step starts ``(L, sub, nb, n)`` (step-major), the state after the block ``(nb, n)`` and the
+    stage offsets ``q : (L, sub, 3, nb, n)`` (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b`` on the stage
+    grid ``bg : (2 L sub + 1, nb, n)`` (or None), ``w : (L sub, nb, n)`` held over each step (or None)."""
+    nb, n = x.shape
+    if bg is None and wn is None:
+        q = c = None
+    else:
+        if bg is None:
+            b0 = bh = b1 = wn
+        else:
+            b0, bh, b1 = bg[0:-1:2], bg[1::2], bg[2::2]                                # (N, nb, n)
+            if wn is not None:
+                b0, bh, b1 = b0 + wn, bh + wn, b1 + wn
+        q2 = (h / 2) * b0
+        k2 = torch.baddbmm(bh, q2, maps.MhT)
+        q3 = (h / 2) * k2
+        k3 = torch.baddbmm(bh, q3, maps.MhT)
+        q4 = h * k3
+        k4 = torch.baddbmm(b1, q4, maps.M1T)
+        c = ((h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)).reshape(L, sub, nb, n)
+        q = torch.stack([q2, q3, q4], 1).reshape(L, sub, 3, nb, n)
+    PhiT = maps.PhiT
+    rc = None                                  # offsets of the composed sample maps, x_{s+1} = x_s Pc_s' + rc_s
+    if c is not None:
+        rc = c[:, 0]
+        for j in range(1, sub):
+            rc = torch.baddbmm(c[:, j], rc, PhiT[:, j])
+    Xs = []
+    for s in range(L):
+        Xs.append(x)
+        x = x @ maps.PcT[s] if rc is None else torch.addmm(rc[s], x, maps.PcT[s])
+    y = torch.stack(Xs, 0)                                                              # (L, nb, n)
+    steps = [y]
+    for j in range(sub - 1):
+        y = torch.bmm(y, PhiT[:, j]) if c is None else torch.baddbmm(c[:, j], y, PhiT[:, j])
+        steps.append(y)
+    return torch.stack(steps, 1), x, q
+
+
+def _tile_stage_values(maps: _BlockMaps, y, u0w, K, L: int, sub: int, n: int, m: int):
+    """Stage values ``Z = [y, u, psi] : (L, nb, sub, 4, n + m (+ m))`` (system-major) of a tile from the stage
+    arguments ``y : (L, sub, 4, nb, n)`` and the probe on the tile's stage grid ``u0w : (nb, m, G)`` (or None)."""
+    nb = y.shape[3]
+    u = None if u0w is None else _grid_stages(u0w.permute(2, 0, 1), L, sub)              # (L, sub, 4, nb, m)
+    if K is not None:
+        uK = torch.matmul(y, K.transpose(0, 1))
+        u = -uK if u is None else u - uK
+    if u is None:
+        u = torch.zeros(L, sub, 4, nb, m, dtype=y.dtype, device=y.device)
+    parts = [y, u]
+    if maps.kind == "scalar":
+        parts.append(torch.matmul(y, maps.F0.transpose(0, 1)) * maps.f_stage[..., None, None])
+    elif maps.kind == "const":
+        parts.append(torch.matmul(y, maps.F0.transpose(0, 1)))
+    elif maps.kind == "general":
+        parts.append(torch.matmul(y, maps.F_stage.transpose(-1, -2)))
+    return torch.cat(parts, -1).permute(0, 3, 1, 2, 4).contiguous()
+
+
+def _tile_integrals_general(Z, W4, n: int, m: int):
+    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(L, nb)`` from their stage values ``Z``:
+    one batched product ``[w y, w]' Z``."""
+    L, nb, sub, _, d = Z.shape
+    Zc = Z.reshape(L * nb, 4 * sub, d)
+    W = W4.repeat(sub)
+    wy = torch.cat([(Zc[..., :n] * W[:, None]).transpose(-1, -2), W.expand(L * nb, 1, 4 * sub)], -2)
+    quad = torch.bmm(wy, Zc).reshape(L, nb, n + 1, d)                                   # (L, nb, n+1, d)
+    return (quad[..., :n, :n], quad[..., :n, n:n + m], quad[..., :n, n + m:], quad[..., n, :n],
+            quad[..., n, n:n + m], quad[..., n, n + m:])
+
+
+def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0w, L: int, sub: int, grad: bool):
+    """The stage arguments ``y`` and the probe ``u0`` at the stages of a tile, system-major:
+    ``(L, nb, sub, 4, n [+ m])``, from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets ``q`` and
+    the probe on the tile's stage grid ``u0w : (nb, m, G)`` (or None). Without autograd the values are written
+    in place into one buffer (no concatenations)."""
+    _, _, nb, n = xs.shape
+    y234 = torch.matmul(xs, maps.PT).reshape(L, sub, nb, 3, n).permute(0, 1, 3, 2, 4)    # (L, sub, 3, nb, n)
+    # stage i of step j sits at grid index 2 j + (0, 1, 1, 2)[i]; as (L, nb, sub, m) views of u0w
+    u0s = None
+    if u0w is not None:
+        m = u0w.shape[1]
+        N = L * sub
+        u0s = [u0w[:, :, off:off + 2 * N:2].reshape(nb, m, L, sub).permute(2, 0, 3, 1) for off in (0, 1, 1, 2)]
+    if grad:
+        y = torch.cat([xs.unsqueeze(2), y234 if q is None else y234 + q], 2).permute(0, 3, 1, 2, 4)
+        if u0s is None:
+            return y
+        return torch.cat([y, torch.stack(u0s, 3)], -1)
+    d = n + (0 if u0w is None else u0w.shape[1])
+    Z = xs.new_empty(L, nb, sub, 4, d)
+    Zs = Z.permute(0, 2, 3, 1, 4)                                                        # (L, sub, 4, nb, d)
+    Zs[:, :, 0, :, :n].copy_(xs)
+    if q is None:
+        Zs[:, :, 1:, :, :n].copy_(y234)
+    else:
+        torch.add(y234, q, out=Zs[:, :, 1:, :, :n])
+    if u0s is not None:
+        for i, v in enumerate(u0s):
+            Z[:, :, :, i, n:].copy_(v)
+    return Z
+
+
+def _tile_integrals(maps: _BlockMaps, Z, has_probe: bool, K, W4, n: int, m: int, grad: bool):
+    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(L, nb)`` of a tile whose camouflage is none,
+    constant or scalar, from ``Z = [y, u0]`` at the stages (:func:`_tile_stage_buffer`), without forming ``u``
+    and ``psi``: with ``u = u0 - K y`` and ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and
+    ``int x psi' = (int f x x') F0'``. All stage products are one batched ``[w y, w f y, w, w f]' [y, u0]`` per
+    pair (RK4's weights ``w`` folded into the left factor)."""
+    L, nb, sub, _, d = Z.shape
+    T = 4 * sub
+    Zc = Z.reshape(L * nb, T, d)
+    Yt = Zc[..., :n].transpose(-1, -2)                                                    # (L nb, n, T)
+    W = W4.repeat(sub)
+    scalar = maps.kind == "scalar"
+    Wf = (maps.f_stage * W4).reshape(L, 1, 1, T) if scalar else None                      # per sample
+    R = 2 * n + 2 if scalar else n + 1
+    if grad:
+        rows = [Yt * W, W.expand(L * nb, 1, T)]
+        if scalar:
+            rows.insert(1, (Yt.reshape(L, nb, n, T) * Wf).reshape(L * nb, n, T))
+            rows.append(Wf.expand(L, nb, 1, T).reshape(L * nb, 1, T))
+        left = torch.cat(rows, -2)
+    else:
+        left = Z.new_empty(L * nb, R, T)
+        torch.mul(Yt, W, out=left[:, :n])
+        left[:, n if not scalar else 2 * n].copy_(W)
+        if scalar:
+            torch.mul(Yt.reshape(L, nb, n, T), Wf, out=left[:, n:2 * n].reshape(L, nb, n, T))
+            left[:, 2 * n + 1].reshape(L, nb, T).copy_(Wf.reshape(L, 1, T))
+    G = torch.bmm(left, Zc).reshape(L, nb, R, d)
+    YY, Ix = G[..., :n, :n], G[..., R - 2 if scalar else R - 1, :n]
+    Ixpsi = Ipsi = None
+    if scalar:
+        F0T = maps.F0.transpose(0, 1)
+        Ixpsi, Ipsi = G[..., n:2 * n, :n] @ F0T, G[..., R - 1, :n] @ F0T
+    elif maps.kind == "const":
+        F0T = maps.F0.transpose(0, 1)
+        Ixpsi, Ipsi = YY @ F0T, Ix @ F0T
+    if has_probe:
+        Ixu, Iu = G[..., :n, n:], G[..., R - 2 if scalar else R - 1, n:]
+        if K is not None:
+            KT = K.transpose(0, 1)
+            Ixu, Iu = Ixu - YY @ KT, Iu - Ix @ KT
+    elif K is not None:
+        KT = K.transpose(0, 1)
+        Ixu, Iu = -(YY @ KT), -(Ix @ KT)
+    else:
+        Ixu = YY.new_zeros(L, nb, n, m)
+        Iu = YY.new_zeros(L, nb, m)
+    return YY, Ixu, Ixpsi, Ix, Iu, Ipsi
+
+
+def _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt, n_samples, substeps, integrals,
+                record_stages, omega) -> Trajectory:
+    """:func:`simulate` by :func:`_simulate_tiled`, assembled into a Trajectory."""
+    n, m = system.n, system.m
+    dtype, device = x0.dtype, x0.device
+    h = dt / substeps
+    shapes = [x0.shape[:-1]]
+    if probe is not None:
+        shapes.append(probe(t_grid[0]).shape[:-1])
+    if process_noise is not None:
+        shapes.append(process_noise.shape[:-2])
+    batch = torch.broadcast_shapes(*shapes)
+    flat = batch if batch else (1,)
+    res = _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0, dt, n_samples, substeps, integrals,
+                          record_stages, flat)
+    unb = lambda v: None if v is None else v.reshape(*batch, *v.shape[1:])          # noqa: E731
+    X = unb(res["X"])
+    _check_states(X, t_grid, n_samples)
+    U = unb(res["U0"])
+    if U is None:
+        U = torch.zeros(*batch, n_samples + 1, m, dtype=dtype, device=device)
+    if K is not None:
+        U = U - X @ K.transpose(-1, -2)
+    Psi = None
+    if camouflage is not None:
+        Psi = (_on_grid(camouflage, t_grid, 2) @ X.unsqueeze(-1)).squeeze(-1)
+    traj = Trajectory(t=t_grid, x=X, u=U, psi=Psi,
+                      rel_error=(omega * h) ** 4 / 2880 + 1e-15 * math.sqrt(n_samples * substeps))
+    if record_stages:
+        k = (2 * torch.arange(substeps, device=device)[:, None]
+             + torch.tensor([0, 1, 1, 2], device=device)).to(dtype)
+        ts = (t0 + dt * torch.arange(n_samples, dtype=dtype, device=device))[:, None, None] + (h / 2) * k
+        rx, ru, rpsi = (unb(res[k]) for k in ("rx", "ru", "rpsi"))
+        traj.stages = StageRecord(t=ts, x=rx, h=h, u=ru, psi=rpsi)
+    if integrals:
+        traj.Ixx, traj.Ixu, traj.Ixpsi, traj.Ix, traj.Iu, traj.Ipsi = (
+            unb(res[k]) for k in ("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"))
     return traj
 
 
