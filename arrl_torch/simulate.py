@@ -348,7 +348,7 @@ def simulate(system, x0, *, dt: float = 0.01, n_samples: int = 200, substeps: Op
             raise ShapeError(f"process_noise: expected shape (*batch, {n_samples * substeps}, {n}), "
                              f"got {tuple(process_noise.shape)}")
         check_finite(process_noise, "process_noise", core=2)
-    if _TILED and _shared_maps(system, K, camouflage):
+    if _shared_maps(system, K, camouflage):
         return _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt, n_samples, substeps,
                            integrals, record_stages, omega)
     if _is_linear(system):
@@ -787,10 +787,9 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # (the symmetric products, x u', x psi' and the plain integrals at once). Sum-of-sines probes are formed on the
 # stage grid by angle addition as one batched product per tile (_SineTiles).
 
-_TILED = True
 _TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
 _TILE_SYSTEMS = 128                  # systems per tile, at most
-_SINE_TABLE = 16                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+_SINE_TABLE = 32                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
 
 
 def _shared_maps(system, K, camouflage) -> bool:
@@ -940,7 +939,8 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
                 u0w = sines.values(t0 + s0 * dt, G)                                       # (nb, m, G)
             else:
                 u0w = None if u0_all is None else u0_all[b0:b1, :, g0:g0 + G]
-            bg = None if u0w is None else torch.matmul(u0w.permute(2, 0, 1), B.transpose(0, 1))   # (G, nb, n)
+            u0g = None if u0w is None else u0w.permute(2, 0, 1).contiguous()                 # (G, nb, m)
+            bg = None if u0g is None else (u0g.reshape(G * nb, m) @ B.transpose(0, 1)).reshape(G, nb, n)
             if u0w is not None:
                 out.put("U0", b0, s0, u0w[:, :, 0:-1:2 * sub].transpose(1, 2), S + 1)
             wn = None if noise is None else noise[b0:b1, s0 * sub:s0 * sub + N].transpose(0, 1)   # (N, nb, n)
@@ -949,10 +949,10 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             xb = x_next
             if not (integrals or record_stages):
                 continue
-            Z = _tile_stage_buffer(maps, xs, q, u0w, Lb, sub, grad)                        # (L, nb, sub, 4, n [+ m])
-            y = Z.permute(0, 2, 3, 1, 4)[..., :n]                                          # (L, sub, 4, nb, n)
+            Y, U = _tile_stage_buffer(maps, xs, q, u0g, Lb, sub, grad)                     # (L, nb, sub, 4, n | m)
+            y = Y.permute(0, 2, 3, 1, 4)                                                   # (L, sub, 4, nb, n)
             if record_stages or maps.kind == "general":
-                Zg = _tile_stage_values(maps, y, u0w, K, Lb, sub, n, m)                    # (L, nb, sub, 4, d)
+                Zg = _tile_stage_values(maps, y, u0g, K, Lb, sub, n, m)                    # (L, nb, sub, 4, d)
                 if record_stages:
                     out.put("rx", b0, s0, Zg[..., :n].transpose(0, 1), S)
                     out.put("ru", b0, s0, Zg[..., n:n + m].transpose(0, 1), S)
@@ -963,7 +963,7 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             if maps.kind == "general":
                 ints = _tile_integrals_general(Zg, W4, n, m)
             else:
-                ints = _tile_integrals(maps, Z, u0w is not None, K, W4, n, m, grad)
+                ints = _tile_integrals(maps, Y, U, K, W4, n, m)
             for key, v in zip(("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"), ints):
                 if v is not None:
                     out.put(key, b0, s0, (v[..., a_idx, b_idx] if key == "Ixx" else v).transpose(0, 1), S)
@@ -1004,9 +1004,10 @@ class _TileOutputs:
 
 def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
     """States at the step starts ``(L, sub, nb, n)`` (step-major), the state after the block ``(nb, n)`` and the
-    stage offsets ``q : (L, sub, 3, nb, n)`` (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b`` on the stage
+    stage offsets ``q : (L sub, nb, 3 n)`` of stages 2-4 (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b`` on the stage
     grid ``bg : (2 L sub + 1, nb, n)`` (or None), ``w : (L sub, nb, n)`` held over each step (or None)."""
     nb, n = x.shape
+    N = L * sub
     if bg is None and wn is None:
         q = c = None
     else:
@@ -1023,7 +1024,7 @@ def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
         q4 = h * k3
         k4 = torch.baddbmm(b1, q4, maps.M1T)
         c = ((h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)).reshape(L, sub, nb, n)
-        q = torch.stack([q2, q3, q4], 1).reshape(L, sub, 3, nb, n)
+        q = torch.stack([q2, q3, q4], 2).reshape(N, nb, 3 * n)
     PhiT = maps.PhiT
     rc = None                                  # offsets of the composed sample maps, x_{s+1} = x_s Pc_s' + rc_s
     if c is not None:
@@ -1042,11 +1043,11 @@ def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
     return torch.stack(steps, 1), x, q
 
 
-def _tile_stage_values(maps: _BlockMaps, y, u0w, K, L: int, sub: int, n: int, m: int):
+def _tile_stage_values(maps: _BlockMaps, y, u0g, K, L: int, sub: int, n: int, m: int):
     """Stage values ``Z = [y, u, psi] : (L, nb, sub, 4, n + m (+ m))`` (system-major) of a tile from the stage
-    arguments ``y : (L, sub, 4, nb, n)`` and the probe on the tile's stage grid ``u0w : (nb, m, G)`` (or None)."""
+    arguments ``y : (L, sub, 4, nb, n)`` and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None)."""
     nb = y.shape[3]
-    u = None if u0w is None else _grid_stages(u0w.permute(2, 0, 1), L, sub)              # (L, sub, 4, nb, m)
+    u = None if u0g is None else _grid_stages(u0g, L, sub)                                # (L, sub, 4, nb, m)
     if K is not None:
         uK = torch.matmul(y, K.transpose(0, 1))
         u = -uK if u is None else u - uK
@@ -1074,82 +1075,74 @@ def _tile_integrals_general(Z, W4, n: int, m: int):
             quad[..., n, n:n + m], quad[..., n, n + m:])
 
 
-def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0w, L: int, sub: int, grad: bool):
-    """The stage arguments ``y`` and the probe ``u0`` at the stages of a tile, system-major:
-    ``(L, nb, sub, 4, n [+ m])``, from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets ``q`` and
-    the probe on the tile's stage grid ``u0w : (nb, m, G)`` (or None). Without autograd the values are written
-    in place into one buffer (no concatenations)."""
+def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: bool):
+    """The stage arguments ``Y : (L, nb, sub, 4, n)`` and the probe at the stages ``U : (L, nb, sub, 4, m)`` (or
+    None) of a tile, system-major, from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets
+    ``q : (L sub, nb, 3 n)`` (or None) and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None).
+    Without autograd the values are written in place (no concatenations)."""
     _, _, nb, n = xs.shape
-    y234 = torch.matmul(xs, maps.PT).reshape(L, sub, nb, 3, n).permute(0, 1, 3, 2, 4)    # (L, sub, 3, nb, n)
-    # stage i of step j sits at grid index 2 j + (0, 1, 1, 2)[i]; as (L, nb, sub, m) views of u0w
-    u0s = None
-    if u0w is not None:
-        m = u0w.shape[1]
-        N = L * sub
-        u0s = [u0w[:, :, off:off + 2 * N:2].reshape(nb, m, L, sub).permute(2, 0, 3, 1) for off in (0, 1, 1, 2)]
+    N = L * sub
+    x2, PT = xs.reshape(N, nb, n), maps.PT.reshape(N, n, 3 * n)
+    y234 = torch.bmm(x2, PT) if q is None else torch.baddbmm(q, x2, PT)                   # y_{2,3,4} = x P' + q
+    y234 = y234.reshape(L, sub, nb, 3, n).permute(0, 1, 3, 2, 4)                          # (L, sub, 3, nb, n)
+    # stage i of step j sits at grid index 2 j + (0, 1, 1, 2)[i]: (L, nb, sub, m) views of u0g
+    u0s = None if u0g is None else [u0g[off:off + 2 * N:2].reshape(L, sub, nb, -1).transpose(1, 2)
+                                    for off in (0, 1, 1, 2)]
     if grad:
-        y = torch.cat([xs.unsqueeze(2), y234 if q is None else y234 + q], 2).permute(0, 3, 1, 2, 4)
-        if u0s is None:
-            return y
-        return torch.cat([y, torch.stack(u0s, 3)], -1)
-    d = n + (0 if u0w is None else u0w.shape[1])
-    Z = xs.new_empty(L, nb, sub, 4, d)
-    Zs = Z.permute(0, 2, 3, 1, 4)                                                        # (L, sub, 4, nb, d)
-    Zs[:, :, 0, :, :n].copy_(xs)
-    if q is None:
-        Zs[:, :, 1:, :, :n].copy_(y234)
-    else:
-        torch.add(y234, q, out=Zs[:, :, 1:, :, :n])
+        Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(0, 3, 1, 2, 4).contiguous()
+        return Y, None if u0s is None else torch.stack(u0s, 3)
+    Y = xs.new_empty(L, nb, sub, 4, n)
+    Ys = Y.permute(0, 2, 3, 1, 4)                                                        # (L, sub, 4, nb, n)
+    Ys[:, :, 0].copy_(xs)
+    Ys[:, :, 1:].copy_(y234)
+    U = None
     if u0s is not None:
+        U = xs.new_empty(L, nb, sub, 4, u0g.shape[-1])
         for i, v in enumerate(u0s):
-            Z[:, :, :, i, n:].copy_(v)
-    return Z
+            U[:, :, :, i].copy_(v)
+    return Y, U
 
 
-def _tile_integrals(maps: _BlockMaps, Z, has_probe: bool, K, W4, n: int, m: int, grad: bool):
+def _mm(a: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """``a @ M`` for ``a : (..., p)`` and an unbatched ``M : (p, q)`` as one 2-D GEMM (a broadcast matmul would
+    run one tiny product per leading index)."""
+    return (a.reshape(-1, a.shape[-1]) @ M).reshape(*a.shape[:-1], M.shape[-1])
+
+
+def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
     """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(L, nb)`` of a tile whose camouflage is none,
-    constant or scalar, from ``Z = [y, u0]`` at the stages (:func:`_tile_stage_buffer`), without forming ``u``
-    and ``psi``: with ``u = u0 - K y`` and ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and
-    ``int x psi' = (int f x x') F0'``. All stage products are one batched ``[w y, w f y, w, w f]' [y, u0]`` per
-    pair (RK4's weights ``w`` folded into the left factor)."""
-    L, nb, sub, _, d = Z.shape
+    constant or scalar, from the stage arguments ``Y`` and the probe at the stages ``U`` (or None)
+    (:func:`_tile_stage_buffer`), without forming ``u`` and ``psi``: with ``u = u0 - K y`` and
+    ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and ``int x psi' = (int f x x') F0'``. RK4's
+    weights ``w`` (and ``w f``) are folded into one factor of each batched product (``[w y]' y``, ``[w f y]' y``,
+    ``u0' [w y]``)."""
+    L, nb, sub = Y.shape[:3]
     T = 4 * sub
-    Zc = Z.reshape(L * nb, T, d)
-    Yt = Zc[..., :n].transpose(-1, -2)                                                    # (L nb, n, T)
-    W = W4.repeat(sub)
-    scalar = maps.kind == "scalar"
-    Wf = (maps.f_stage * W4).reshape(L, 1, 1, T) if scalar else None                      # per sample
-    R = 2 * n + 2 if scalar else n + 1
-    if grad:
-        rows = [Yt * W, W.expand(L * nb, 1, T)]
-        if scalar:
-            rows.insert(1, (Yt.reshape(L, nb, n, T) * Wf).reshape(L * nb, n, T))
-            rows.append(Wf.expand(L, nb, 1, T).reshape(L * nb, 1, T))
-        left = torch.cat(rows, -2)
-    else:
-        left = Z.new_empty(L * nb, R, T)
-        torch.mul(Yt, W, out=left[:, :n])
-        left[:, n if not scalar else 2 * n].copy_(W)
-        if scalar:
-            torch.mul(Yt.reshape(L, nb, n, T), Wf, out=left[:, n:2 * n].reshape(L, nb, n, T))
-            left[:, 2 * n + 1].reshape(L, nb, T).copy_(Wf.reshape(L, 1, T))
-    G = torch.bmm(left, Zc).reshape(L, nb, R, d)
-    YY, Ix = G[..., :n, :n], G[..., R - 2 if scalar else R - 1, :n]
+    Wn = W4.repeat(sub).repeat_interleave(n)                                              # (T n,)
+    Yw = (Y.reshape(L * nb, T * n) * Wn).reshape(L * nb, T, n)
+    Yc = Y.reshape(L * nb, T, n)
+    YY = torch.bmm(Yw.transpose(1, 2), Yc).reshape(L, nb, n, n)
+    Ix = Yw.sum(1).reshape(L, nb, n)
     Ixpsi = Ipsi = None
-    if scalar:
+    if maps.kind == "scalar":
+        Wf = (maps.f_stage * W4).reshape(L, 1, T).repeat_interleave(n, -1)                # (L, 1, T n)
+        Yf = (Y.reshape(L, nb, T * n) * Wf).reshape(L * nb, T, n)
         F0T = maps.F0.transpose(0, 1)
-        Ixpsi, Ipsi = G[..., n:2 * n, :n] @ F0T, G[..., R - 1, :n] @ F0T
+        Ixpsi = _mm(torch.bmm(Yf.transpose(1, 2), Yc).reshape(L, nb, n, n), F0T)
+        Ipsi = _mm(Yf.sum(1).reshape(L, nb, n), F0T)
     elif maps.kind == "const":
         F0T = maps.F0.transpose(0, 1)
-        Ixpsi, Ipsi = YY @ F0T, Ix @ F0T
-    if has_probe:
-        Ixu, Iu = G[..., :n, n:], G[..., R - 2 if scalar else R - 1, n:]
+        Ixpsi, Ipsi = _mm(YY, F0T), _mm(Ix, F0T)
+    if U is not None:
+        Uc = U.reshape(L * nb, T, m)
+        Ixu = torch.bmm(Yw.transpose(1, 2), Uc).reshape(L, nb, n, m)
+        Iu = (Uc.transpose(1, 2) @ W4.repeat(sub)).reshape(L, nb, m)
         if K is not None:
             KT = K.transpose(0, 1)
-            Ixu, Iu = Ixu - YY @ KT, Iu - Ix @ KT
+            Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
     elif K is not None:
         KT = K.transpose(0, 1)
-        Ixu, Iu = -(YY @ KT), -(Ix @ KT)
+        Ixu, Iu = -_mm(YY, KT), -_mm(Ix, KT)
     else:
         Ixu = YY.new_zeros(L, nb, n, m)
         Iu = YY.new_zeros(L, nb, m)

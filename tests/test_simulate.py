@@ -325,3 +325,76 @@ def test_linear_step_maps_equal_the_stage_loop(case):
         ga, = torch.autograd.grad((fast.Ixx.sum() + fast.Ixpsi.sum()), coef, retain_graph=True)
         gb, = torch.autograd.grad((loop.Ixx.sum() + loop.Ixpsi.sum()), coef)
         torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-13 * float(gb.abs().max()))
+
+
+class _ListProbe:
+    """A sum of sines behind a plain callable (no vectorised family): simulate evaluates it time by time."""
+
+    def __init__(self, probe):
+        self.probe = probe
+
+    def __call__(self, t):
+        return self.probe(t)
+
+
+@pytest.mark.parametrize("case", ["paper_K", "generic_probe_record", "constant_noise", "fourier", "bare",
+                                  "noise_only"])
+def test_tiles_of_systems_and_samples_equal_the_stage_loop(case, monkeypatch):
+    """Batch-free maps run in tiles of (samples x systems): with tiles far smaller than the run (uneven in both
+    directions) every output equals the stage-by-stage loop to rounding (values and gradients)."""
+    import importlib
+    sim = importlib.import_module("arrl_torch.simulate")            # the module (the package exports the function)
+    from arrl_torch.signals import ConstantCamouflage, FourierCamouflage
+    monkeypatch.setattr(sim, "_TILE_SYSTEMS", 2)
+    monkeypatch.setattr(sim, "_TILE_SYSTEM_SAMPLES", 6)
+    monkeypatch.setattr(sim, "_SINE_TABLE", 4)
+    g = torch.Generator().manual_seed(5)
+    n, m, S, sub, dt = 4, 2, 11, 3, 0.02
+    A, B = (torch.as_tensor(v, dtype=T) for v in random_stable_system(n, m, 2))
+    x0 = torch.randn(5, n, generator=g, dtype=T)
+    amp = torch.rand(5, m, 4, generator=g, dtype=T).requires_grad_(True)
+    probe = SumOfSines(amp, 1.0 + 30 * torch.rand(5, m, 4, generator=g, dtype=T),
+                       6 * torch.rand(5, m, 4, generator=g, dtype=T))
+    kw, params = dict(probe=probe), [amp]
+    if case == "paper_K":
+        kw.update(camouflage=paper_camouflage(n, m), K=0.3 * torch.randn(m, n, generator=g, dtype=T))
+    elif case == "generic_probe_record":
+        kw.update(probe=_ListProbe(probe), camouflage=paper_camouflage(n, m), record_stages=True)
+    elif case == "constant_noise":
+        coef = torch.randn(m, n, generator=g, dtype=T).requires_grad_(True)
+        kw.update(camouflage=ConstantCamouflage(coef, 0.5), K=0.2 * torch.ones(m, n, dtype=T),
+                  process_noise=torch.randn(5, S * sub, n, generator=g, dtype=T))
+        params.append(coef)
+    elif case == "fourier":
+        coef = torch.randn(m, n, 5, generator=g, dtype=T).requires_grad_(True)
+        kw.update(camouflage=FourierCamouflage(coef, 0.5, stage_times(0.0, dt, S, sub), t0=0.0, T_window=S * dt),
+                  record_stages=True)
+        params.append(coef)
+    elif case == "bare":
+        kw, params = dict(K=0.2 * torch.ones(m, n, dtype=T)), []
+    elif case == "noise_only":
+        kw, params = dict(process_noise=torch.randn(S * sub, n, generator=g, dtype=T)), []
+    system = LinearSystem(A, B)
+    assert sim._shared_maps(system, kw.get("K"), kw.get("camouflage"))
+    tiled = simulate(system, x0, dt=dt, n_samples=S, substeps=sub, **kw)
+    loop = simulate(_GenericPlant(system), x0, dt=dt, n_samples=S, substeps=sub, **kw)
+    for f in FIELDS:
+        a, b = getattr(tiled, f), getattr(loop, f)
+        assert (a is None) == (b is None), f
+        if a is not None:
+            assert a.shape == b.shape, f
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13 * float(b.abs().max()), msg=f)
+    if kw.get("record_stages"):
+        for f in ("t", "x", "u", "psi"):
+            torch.testing.assert_close(getattr(tiled.stages, f), getattr(loop.stages, f), rtol=1e-12, atol=1e-14)
+    with torch.no_grad():                                      # the in-place (no autograd) form of the tiles
+        plain = simulate(system, x0, dt=dt, n_samples=S, substeps=sub, **kw)
+    for f in FIELDS:
+        if getattr(plain, f) is not None:
+            torch.testing.assert_close(getattr(plain, f), getattr(tiled, f), rtol=1e-13, atol=1e-15, msg=f)
+    if params:
+        loss = lambda tr: tr.Ixx.sum() + tr.Ixu.sum() + (0 if tr.Ixpsi is None else tr.Ixpsi.sum())  # noqa: E731
+        ga = torch.autograd.grad(loss(tiled), params, retain_graph=True)   # a camouflage family shares its norm
+        gb = torch.autograd.grad(loss(loop), params)
+        for a, b in zip(ga, gb):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12 * float(b.abs().max()))
