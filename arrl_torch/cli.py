@@ -30,8 +30,11 @@ __all__ = ["main", "build_parser"]
 _MATRIX_HELP = ("a .npy, .csv or .txt file holding the matrix, or a number c for c * I")
 
 
-def _matrix(spec: str, size: tuple, name: str) -> torch.Tensor:
-    """A matrix from a file (.npy, or text for np.loadtxt with commas or blanks) or ``c`` meaning ``c * I``."""
+def _matrix(spec: str, size: tuple, name: str, *, dtype: torch.dtype, device) -> torch.Tensor:
+    """A matrix from a file (.npy, or text for np.loadtxt with commas or blanks) or ``c`` meaning ``c * I``.
+
+    The file is read on the host; the matrix is built with the recording's ``dtype`` and on its ``device``
+    (given explicitly: the command line loads its recording from a file, so both are the CPU's today)."""
     try:
         c = float(spec)
     except ValueError:
@@ -40,7 +43,7 @@ def _matrix(spec: str, size: tuple, name: str) -> torch.Tensor:
         if size[0] != size[1] and c != 0:
             raise ParameterError(f"--{name} {spec}: a number means {spec} * I, which needs a square matrix; "
                                  f"{name} is {size[0]} x {size[1]}: give a file")
-        return c * torch.eye(*size, dtype=torch.float64)
+        return c * torch.eye(*size, dtype=dtype, device=device)
     path = pathlib.Path(spec)
     if not path.exists():
         raise ParameterError(f"--{name} {spec}: no such file (expected {_MATRIX_HELP})")
@@ -57,7 +60,7 @@ def _matrix(spec: str, size: tuple, name: str) -> torch.Tensor:
     if a.shape != size:
         raise ShapeError(f"--{name} {spec}: expected a {size[0]} x {size[1]} matrix for this record, got shape "
                          f"{a.shape}")
-    return torch.as_tensor(a)
+    return torch.as_tensor(a, dtype=dtype, device=device)
 
 
 def _columns(arg: Optional[str]):
@@ -169,9 +172,10 @@ def _cmd_learn(args) -> int:
         warnings.simplefilter("always")
         rec = _load(args)
         n, m = rec.x.shape[-1], rec.u.shape[-1]
-        Q = _matrix(args.Q, (n, n), "Q")
-        R = _matrix(args.R, (m, m), "R")
-        K0 = _matrix(args.K0, (m, n), "K0") if args.K0 is not None else None
+        on = dict(dtype=rec.x.dtype, device=rec.x.device)                # the recording's (read from a file)
+        Q = _matrix(args.Q, (n, n), "Q", **on)
+        R = _matrix(args.R, (m, m), "R", **on)
+        K0 = _matrix(args.K0, (m, n), "K0", **on) if args.K0 is not None else None
         algorithm = args.algorithm or ("reduced" if rec.psi is not None else "alg1")
         if algorithm != "alg1" and rec.psi is None:
             raise ParameterError(f"--algorithm {algorithm}: the recording has no camouflage record psi "

@@ -195,7 +195,7 @@ def _check_option(value, name, options):
 
 def interval_boundaries(t, *, samples_per_interval: Optional[int] = None, boundaries=None,
                         skip: int = 0) -> torch.Tensor:
-    """Sample indices ``(L+1,)`` of the interval boundaries.
+    """Sample indices ``(L+1,)`` (long, on ``t``'s device) of the interval boundaries.
 
     Parameters
     ----------
@@ -210,7 +210,7 @@ def interval_boundaries(t, *, samples_per_interval: Optional[int] = None, bounda
     if boundaries is not None:
         if samples_per_interval is not None or skip:
             raise ParameterError("boundaries: give either boundaries or samples_per_interval/skip, not both")
-        b = torch.as_tensor(np.asarray(boundaries))
+        b = torch.as_tensor(np.asarray(boundaries), device=t.device)
         if b.dim() != 1 or b.shape[0] < 2:
             raise ShapeError(f"boundaries: expected a 1-D array of at least 2 entries, got shape {tuple(b.shape)}")
         if b.is_floating_point():
@@ -226,7 +226,7 @@ def interval_boundaries(t, *, samples_per_interval: Optional[int] = None, bounda
                                      f"t[{int(near[j])}] = {float(t[near[j]])!r}); interval boundaries must be "
                                      f"sample instants")
             b = near
-        b = b.to(torch.long).cpu()
+        b = b.to(dtype=torch.long, device=t.device)
         if bool((b < 0).any()) or bool((b > S).any()):
             raise ParameterError(f"boundaries: sample indices must lie in [0, {S}], got {b.min().item()} .. "
                                  f"{b.max().item()}")
@@ -238,7 +238,7 @@ def interval_boundaries(t, *, samples_per_interval: Optional[int] = None, bounda
         raise ParameterError(f"samples_per_interval={samples_per_interval}, skip={skip}: need k >= 1 and "
                              f"skip + k <= {S} sample spans")
     L = (S - skip) // k
-    return skip + k * torch.arange(L + 1)
+    return skip + k * torch.arange(L + 1, device=t.device)
 
 
 def quadrature_order(quadrature: str, input_hold: str = "continuous", psi_hold: str = "continuous", *,
@@ -550,9 +550,10 @@ def _feedback_correction(z: torch.Tensor, x: torch.Tensor, dX: torch.Tensor) -> 
     return torch.einsum("...sgn,...cn->...sgc", dX, G)
 
 
-def _decimated(S: int, step: int) -> torch.Tensor:
-    k = torch.arange(0, S + 1, step)
-    return torch.cat([k, torch.tensor([S])]) if S % step else k
+def _decimated(S: int, step: int, device=None) -> torch.Tensor:
+    """Every ``step``-th sample index of ``0 .. S``, and ``S``."""
+    k = torch.arange(0, S + 1, step, device=device)
+    return torch.cat([k, torch.tensor([S], device=device)]) if S % step else k
 
 
 def recorded_trajectory(t, x, u, psi=None, *, quadrature: str = "spline", input_hold: str = "continuous",
@@ -585,7 +586,7 @@ def recorded_trajectory(t, x, u, psi=None, *, quadrature: str = "spline", input_
     S = t.shape[0] - 1
     if int(knot_step) < 1:
         raise ParameterError(f"knot_step: expected an integer >= 1, got {knot_step!r}")
-    knots = _decimated(S, int(knot_step))
+    knots = _decimated(S, int(knot_step), t.device)
     I = _span_integrals(t, x, u, psi, quadrature=quadrature, input_hold=input_hold, psi_hold=psi_hold,
                         probe=probe, camouflage=camouflage, knots=knots, nodes=nodes,
                         hold_terms=hold_terms)

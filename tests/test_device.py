@@ -20,12 +20,9 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "arrl_torch"
 CONSTRUCTORS = {"zeros", "ones", "eye", "full", "arange", "linspace", "logspace", "tensor", "empty", "rand", "randn",
                 "randint"}
 MARKER = "# device: moved"
-# Modules that still build tensors without device= (owned elsewhere, being fixed there); remove an entry once its
-# module passes, test_not_excluded_needlessly says when.
-EXCLUDED = {
-    "recorded.py",         # recorded-data quadrature: index and weight tensors built on the CPU
-    "cli.py",              # the command line builds CPU tensors from files (CPU by design, not yet marked)
-}
+# Modules that build tensors without device= (none today); remove an entry once its module passes,
+# test_not_excluded_needlessly says when.
+EXCLUDED: set = set()
 
 
 def _offences(path: pathlib.Path) -> list:
