@@ -1103,6 +1103,13 @@ def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: boo
     return Y, U
 
 
+def _kron_eye(w: torch.Tensor, d: int) -> torch.Tensor:
+    """``w (x) I_d : (*b, T d, d)`` for weights ``w : (*b, T)``: ``Z (w (x) I)`` sums ``w_t z_t`` over the ``T`` rows of
+    ``Z : (T, d)`` flattened to ``(T d,)``, as one dense GEMM (a batched mat-vec per pair is far slower)."""
+    eye = torch.eye(d, dtype=w.dtype, device=w.device)
+    return (w[..., :, None, None] * eye).reshape(*w.shape[:-1], w.shape[-1] * d, d)
+
+
 def _mm(a: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
     """``a @ M`` for ``a : (..., p)`` and an unbatched ``M : (p, q)`` as one 2-D GEMM (a broadcast matmul would
     run one tiny product per leading index)."""
@@ -1122,21 +1129,23 @@ def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
     Yw = (Y.reshape(L * nb, T * n) * Wn).reshape(L * nb, T, n)
     Yc = Y.reshape(L * nb, T, n)
     YY = torch.bmm(Yw.transpose(1, 2), Yc).reshape(L, nb, n, n)
-    Ix = Yw.sum(1).reshape(L, nb, n)
+    # plain integrals as one 2-D GEMM each: sum_t w_t y_t = Y (w (x) I)
+    Ix = (Y.reshape(L * nb, T * n) @ _kron_eye(W4.repeat(sub), n)).reshape(L, nb, n)
     Ixpsi = Ipsi = None
     if maps.kind == "scalar":
         Wf = (maps.f_stage * W4).reshape(L, 1, T).repeat_interleave(n, -1)                # (L, 1, T n)
         Yf = (Y.reshape(L, nb, T * n) * Wf).reshape(L * nb, T, n)
         F0T = maps.F0.transpose(0, 1)
         Ixpsi = _mm(torch.bmm(Yf.transpose(1, 2), Yc).reshape(L, nb, n, n), F0T)
-        Ipsi = _mm(Yf.sum(1).reshape(L, nb, n), F0T)
+        Ipsi = _mm(torch.bmm(Y.reshape(L, nb, T * n), _kron_eye(maps.f_stage.reshape(L, T) * W4.repeat(sub), n)),
+                   F0T)
     elif maps.kind == "const":
         F0T = maps.F0.transpose(0, 1)
         Ixpsi, Ipsi = _mm(YY, F0T), _mm(Ix, F0T)
     if U is not None:
         Uc = U.reshape(L * nb, T, m)
         Ixu = torch.bmm(Yw.transpose(1, 2), Uc).reshape(L, nb, n, m)
-        Iu = (Uc.transpose(1, 2) @ W4.repeat(sub)).reshape(L, nb, m)
+        Iu = (U.reshape(L * nb, T * m) @ _kron_eye(W4.repeat(sub), m)).reshape(L, nb, m)
         if K is not None:
             KT = K.transpose(0, 1)
             Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
@@ -1174,7 +1183,7 @@ def _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt,
         U = U - X @ K.transpose(-1, -2)
     Psi = None
     if camouflage is not None:
-        Psi = (_on_grid(camouflage, t_grid, 2) @ X.unsqueeze(-1)).squeeze(-1)
+        Psi = torch.einsum("tmn,...tn->...tm", _on_grid(camouflage, t_grid, 2), X)   # F unbatched
     traj = Trajectory(t=t_grid, x=X, u=U, psi=Psi,
                       rel_error=(omega * h) ** 4 / 2880 + 1e-15 * math.sqrt(n_samples * substeps))
     if record_stages:
