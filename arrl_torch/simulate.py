@@ -16,7 +16,11 @@ any plant runs stage by stage, with the probe and camouflage of each sample eval
 times in one call; a :class:`~arrl_torch.systems.LinearSystem` runs through the RK4 step maps: with
 ``M(t) = A - B K + B F(t)`` one step is affine, ``x_{k+1} = Phi_k x_k + c_k``, and so is every stage
 argument, so the maps of all steps are built in a few batched operations and only the recurrence over
-samples is sequential (blocks of samples bound the memory of large batches).
+samples is sequential (blocks of samples bound the memory of large batches). When ``A``, ``B``, ``K`` and
+``F(t)`` carry no batch dims (a batch of initial states, probes or noise draws on one plant), the maps of
+each block are built once for all systems and the batch runs in tiles of (samples x systems) that stay in
+cache; for no, constant or scalar camouflage ``F(t) = f(t) F0`` the integrals involving ``u = u0 - K x`` and
+``psi = F(t) x`` are formed from those of ``x`` and ``u0`` (docs/theory.md, section 4).
 
 RK4 applied to a quadrature state ``z' = g(t, x)`` is the stage-weighted sum ``h/6 (1, 2, 2, 1)`` of
 ``g`` at the stage arguments (docs/theory.md, section 4). :func:`rk4_step` is the package's one RK4
