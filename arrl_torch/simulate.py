@@ -783,13 +783,15 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # --------------------------------------------------------------------------------------------------------------
 # When A, B, K and F(t) carry no batch dims (only x0, the probe or the noise do), the step maps of a block of
 # samples are built once and applied to every system; the batch is processed in tiles of about _TILE_SYSTEM_SAMPLES
-# (system, sample) pairs, so the stage values of a tile (40 x 18 doubles per pair for the consensus plant) stay in
-# the last-level cache while they are formed and contracted. Inside a tile the stage-wise operations run
-# step-major (one GEMM per step over the systems of the tile) and write into a buffer laid out system-major
-# (L, Bc, substeps, 4, n + 2m), where each (sample, system) pair is one (4 substeps) x (n + 2m) matrix: the
-# interval integrals of all pairs are then one batched product [w y, w]' Z with the stage weights folded in
-# (the symmetric products, x u', x psi' and the plain integrals at once). Sum-of-sines probes are formed on the
-# stage grid by angle addition as one batched product per tile (_SineTiles).
+# (system, sample) pairs, so the stage values of a tile (4 substeps x (n + m) doubles per pair) stay in the
+# last-level cache while they are formed and contracted. Inside a tile the stage-wise operations run step-major
+# (one GEMM per step over the systems of the tile) and are written system-major, (Bc, L, substeps, 4, n) for the
+# stage arguments and (..., m) for the probe at the stages, so that each (system, sample) pair is one
+# (4 substeps) x n matrix: its integrals are then a few batched products with RK4's weights folded into one
+# factor. For no, constant or scalar camouflage neither u nor psi is formed at the stages (_tile_integrals);
+# a time-varying F(t) forms both (_tile_stage_values). Sum-of-sines probes are formed on the stage grid by angle
+# addition as one batched product per tile (_SineTiles). Measured for 1024 consensus explorations:
+# docs/theory.md, section 4, and benchmarks/simulation.py.
 
 _TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
 _TILE_SYSTEMS = 128                  # systems per tile, at most
@@ -953,15 +955,15 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             xb = x_next
             if not (integrals or record_stages):
                 continue
-            Y, U = _tile_stage_buffer(maps, xs, q, u0g, Lb, sub, grad)                     # (L, nb, sub, 4, n | m)
-            y = Y.permute(0, 2, 3, 1, 4)                                                   # (L, sub, 4, nb, n)
+            Y, U = _tile_stage_buffer(maps, xs, q, u0g, Lb, sub, grad)                     # (nb, L, sub, 4, n | m)
+            y = Y.permute(1, 2, 3, 0, 4)                                                   # (L, sub, 4, nb, n)
             if record_stages or maps.kind == "general":
-                Zg = _tile_stage_values(maps, y, u0g, K, Lb, sub, n, m)                    # (L, nb, sub, 4, d)
+                Zg = _tile_stage_values(maps, y, u0g, K, Lb, sub, n, m)                    # (nb, L, sub, 4, d)
                 if record_stages:
-                    out.put("rx", b0, s0, Zg[..., :n].transpose(0, 1), S)
-                    out.put("ru", b0, s0, Zg[..., n:n + m].transpose(0, 1), S)
+                    out.put("rx", b0, s0, Zg[..., :n], S)
+                    out.put("ru", b0, s0, Zg[..., n:n + m], S)
                     if camouflage is not None:
-                        out.put("rpsi", b0, s0, Zg[..., n + m:].transpose(0, 1), S)
+                        out.put("rpsi", b0, s0, Zg[..., n + m:], S)
             if not integrals:
                 continue
             if maps.kind == "general":
@@ -970,7 +972,7 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
                 ints = _tile_integrals(maps, Y, U, K, W4, n, m)
             for key, v in zip(("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"), ints):
                 if v is not None:
-                    out.put(key, b0, s0, (v[..., a_idx, b_idx] if key == "Ixx" else v).transpose(0, 1), S)
+                    out.put(key, b0, s0, v[..., a_idx, b_idx] if key == "Ixx" else v, S)
         out.put("X", b0, S, xb.unsqueeze(1), S + 1)
         if sines is not None:
             out.put("U0", b0, S, sines.values(t0 + S * dt, 1).transpose(1, 2), S + 1)
@@ -1008,8 +1010,9 @@ class _TileOutputs:
 
 def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
     """States at the step starts ``(L, sub, nb, n)`` (step-major), the state after the block ``(nb, n)`` and the
-    stage offsets ``q : (L sub, nb, 3 n)`` of stages 2-4 (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b`` on the stage
-    grid ``bg : (2 L sub + 1, nb, n)`` (or None), ``w : (L sub, nb, n)`` held over each step (or None)."""
+    stage offsets ``q : (L sub, nb, 3 n)`` of stages 2-4 (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b``
+    on the stage grid ``bg : (2 L sub + 1, nb, n)`` (or None), ``w : (L sub, nb, n)`` held over each step (or
+    None)."""
     nb, n = x.shape
     N = L * sub
     if bg is None and wn is None:
@@ -1048,7 +1051,7 @@ def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
 
 
 def _tile_stage_values(maps: _BlockMaps, y, u0g, K, L: int, sub: int, n: int, m: int):
-    """Stage values ``Z = [y, u, psi] : (L, nb, sub, 4, n + m (+ m))`` (system-major) of a tile from the stage
+    """Stage values ``Z = [y, u, psi] : (nb, L, sub, 4, n + m (+ m))`` (system-major) of a tile from the stage
     arguments ``y : (L, sub, 4, nb, n)`` and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None)."""
     nb = y.shape[3]
     u = None if u0g is None else _grid_stages(u0g, L, sub)                                # (L, sub, 4, nb, m)
@@ -1064,11 +1067,11 @@ def _tile_stage_values(maps: _BlockMaps, y, u0g, K, L: int, sub: int, n: int, m:
         parts.append(torch.matmul(y, maps.F0.transpose(0, 1)))
     elif maps.kind == "general":
         parts.append(torch.matmul(y, maps.F_stage.transpose(-1, -2)))
-    return torch.cat(parts, -1).permute(0, 3, 1, 2, 4).contiguous()
+    return torch.cat(parts, -1).permute(3, 0, 1, 2, 4).contiguous()
 
 
 def _tile_integrals_general(Z, W4, n: int, m: int):
-    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(L, nb)`` from their stage values ``Z``:
+    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(nb, L)`` from their stage values ``Z``:
     one batched product ``[w y, w]' Z``."""
     L, nb, sub, _, d = Z.shape
     Zc = Z.reshape(L * nb, 4 * sub, d)
@@ -1080,7 +1083,7 @@ def _tile_integrals_general(Z, W4, n: int, m: int):
 
 
 def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: bool):
-    """The stage arguments ``Y : (L, nb, sub, 4, n)`` and the probe at the stages ``U : (L, nb, sub, 4, m)`` (or
+    """The stage arguments ``Y : (nb, L, sub, 4, n)`` and the probe at the stages ``U : (nb, L, sub, 4, m)`` (or
     None) of a tile, system-major, from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets
     ``q : (L sub, nb, 3 n)`` (or None) and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None).
     Without autograd the values are written in place (no concatenations)."""
@@ -1089,19 +1092,19 @@ def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: boo
     x2, PT = xs.reshape(N, nb, n), maps.PT.reshape(N, n, 3 * n)
     y234 = torch.bmm(x2, PT) if q is None else torch.baddbmm(q, x2, PT)                   # y_{2,3,4} = x P' + q
     y234 = y234.reshape(L, sub, nb, 3, n).permute(0, 1, 3, 2, 4)                          # (L, sub, 3, nb, n)
-    # stage i of step j sits at grid index 2 j + (0, 1, 1, 2)[i]: (L, nb, sub, m) views of u0g
-    u0s = None if u0g is None else [u0g[off:off + 2 * N:2].reshape(L, sub, nb, -1).transpose(1, 2)
+    # stage i of step j sits at grid index 2 j + (0, 1, 1, 2)[i]: (nb, L, sub, m) views of u0g
+    u0s = None if u0g is None else [u0g[off:off + 2 * N:2].reshape(L, sub, nb, -1).permute(2, 0, 1, 3)
                                     for off in (0, 1, 1, 2)]
     if grad:
-        Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(0, 3, 1, 2, 4).contiguous()
+        Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(3, 0, 1, 2, 4).contiguous()
         return Y, None if u0s is None else torch.stack(u0s, 3)
-    Y = xs.new_empty(L, nb, sub, 4, n)
-    Ys = Y.permute(0, 2, 3, 1, 4)                                                        # (L, sub, 4, nb, n)
+    Y = xs.new_empty(nb, L, sub, 4, n)
+    Ys = Y.permute(1, 2, 3, 0, 4)                                                        # (L, sub, 4, nb, n)
     Ys[:, :, 0].copy_(xs)
     Ys[:, :, 1:].copy_(y234)
     U = None
     if u0s is not None:
-        U = xs.new_empty(L, nb, sub, 4, u0g.shape[-1])
+        U = xs.new_empty(nb, L, sub, 4, u0g.shape[-1])
         for i, v in enumerate(u0s):
             U[:, :, :, i].copy_(v)
     return Y, U
@@ -1121,35 +1124,34 @@ def _mm(a: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
 
 
 def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
-    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(L, nb)`` of a tile whose camouflage is none,
+    """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(nb, L)`` of a tile whose camouflage is none,
     constant or scalar, from the stage arguments ``Y`` and the probe at the stages ``U`` (or None)
     (:func:`_tile_stage_buffer`), without forming ``u`` and ``psi``: with ``u = u0 - K y`` and
     ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and ``int x psi' = (int f x x') F0'``. RK4's
     weights ``w`` (and ``w f``) are folded into one factor of each batched product (``[w y]' y``, ``[w f y]' y``,
     ``u0' [w y]``)."""
-    L, nb, sub = Y.shape[:3]
+    nb, L, sub = Y.shape[:3]
     T = 4 * sub
     Wn = W4.repeat(sub).repeat_interleave(n)                                              # (T n,)
     Yw = (Y.reshape(L * nb, T * n) * Wn).reshape(L * nb, T, n)
     Yc = Y.reshape(L * nb, T, n)
-    YY = torch.bmm(Yw.transpose(1, 2), Yc).reshape(L, nb, n, n)
+    YY = torch.bmm(Yw.transpose(1, 2), Yc).reshape(nb, L, n, n)
     # plain integrals as one 2-D GEMM each: sum_t w_t y_t = Y (w (x) I)
-    Ix = (Y.reshape(L * nb, T * n) @ _kron_eye(W4.repeat(sub), n)).reshape(L, nb, n)
+    Ix = (Y.reshape(L * nb, T * n) @ _kron_eye(W4.repeat(sub), n)).reshape(nb, L, n)
     Ixpsi = Ipsi = None
     if maps.kind == "scalar":
-        Wf = (maps.f_stage * W4).reshape(L, 1, T).repeat_interleave(n, -1)                # (L, 1, T n)
-        Yf = (Y.reshape(L, nb, T * n) * Wf).reshape(L * nb, T, n)
+        Wf = (maps.f_stage * W4).reshape(L, T).repeat_interleave(n, -1)                   # (L, T n)
+        Yf = (Y.reshape(nb, L, T * n) * Wf).reshape(L * nb, T, n)
         F0T = maps.F0.transpose(0, 1)
-        Ixpsi = _mm(torch.bmm(Yf.transpose(1, 2), Yc).reshape(L, nb, n, n), F0T)
-        Ipsi = _mm(torch.bmm(Y.reshape(L, nb, T * n), _kron_eye(maps.f_stage.reshape(L, T) * W4.repeat(sub), n)),
-                   F0T)
+        Ixpsi = _mm(torch.bmm(Yf.transpose(1, 2), Yc).reshape(nb, L, n, n), F0T)
+        Ipsi = _mm((Yf.reshape(L * nb, T * n) @ _kron_eye(torch.ones_like(W4).repeat(sub), n)).reshape(nb, L, n), F0T)
     elif maps.kind == "const":
         F0T = maps.F0.transpose(0, 1)
         Ixpsi, Ipsi = _mm(YY, F0T), _mm(Ix, F0T)
     if U is not None:
         Uc = U.reshape(L * nb, T, m)
-        Ixu = torch.bmm(Yw.transpose(1, 2), Uc).reshape(L, nb, n, m)
-        Iu = (U.reshape(L * nb, T * m) @ _kron_eye(W4.repeat(sub), m)).reshape(L, nb, m)
+        Ixu = torch.bmm(Yw.transpose(1, 2), Uc).reshape(nb, L, n, m)
+        Iu = (U.reshape(L * nb, T * m) @ _kron_eye(W4.repeat(sub), m)).reshape(nb, L, m)
         if K is not None:
             KT = K.transpose(0, 1)
             Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
@@ -1157,8 +1159,8 @@ def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
         KT = K.transpose(0, 1)
         Ixu, Iu = -_mm(YY, KT), -_mm(Ix, KT)
     else:
-        Ixu = YY.new_zeros(L, nb, n, m)
-        Iu = YY.new_zeros(L, nb, m)
+        Ixu = YY.new_zeros(nb, L, n, m)
+        Iu = YY.new_zeros(nb, L, m)
     return YY, Ixu, Ixpsi, Ix, Iu, Ipsi
 
 
