@@ -793,7 +793,7 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # addition as one batched product per tile (_SineTiles). Measured for 1024 consensus explorations:
 # docs/theory.md, section 4, and benchmarks/simulation.py.
 
-_TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
+_TILE_SYSTEM_SAMPLES = 2560          # (system, sample) pairs per tile
 _TILE_SYSTEMS = 128                  # systems per tile, at most
 _SINE_TABLE = 32                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
 
@@ -950,7 +950,7 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             if u0w is not None:
                 out.put("U0", b0, s0, u0w[:, :, 0:-1:2 * sub].transpose(1, 2), S + 1)
             wn = None if noise is None else noise[b0:b1, s0 * sub:s0 * sub + N].transpose(0, 1)   # (N, nb, n)
-            xs, x_next, q = _tile_states(maps, xb, bg, wn, h, Lb, sub)
+            xs, x_next, q = _tile_states(maps, xb, bg, wn, h, Lb, sub, grad)
             out.put("X", b0, s0, xs[:, 0].transpose(0, 1), S + 1)                             # (nb, L, n)
             xb = x_next
             if not (integrals or record_stages):
@@ -1008,11 +1008,11 @@ class _TileOutputs:
         return torch.cat([torch.cat(chunks[b0], 1) for b0 in sorted(chunks)], 0)
 
 
-def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
+def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int, grad: bool = True):
     """States at the step starts ``(L, sub, nb, n)`` (step-major), the state after the block ``(nb, n)`` and the
     stage offsets ``q : (L sub, nb, 3 n)`` of stages 2-4 (or None) of RK4 for ``x' = M(t) x + b(t) + w``, ``b``
     on the stage grid ``bg : (2 L sub + 1, nb, n)`` (or None), ``w : (L sub, nb, n)`` held over each step (or
-    None)."""
+    None). Without ``grad`` the offsets are written into one buffer (no stacking)."""
     nb, n = x.shape
     N = L * sub
     if bg is None and wn is None:
@@ -1024,14 +1024,26 @@ def _tile_states(maps: _BlockMaps, x, bg, wn, h: float, L: int, sub: int):
             b0, bh, b1 = bg[0:-1:2], bg[1::2], bg[2::2]                                # (N, nb, n)
             if wn is not None:
                 b0, bh, b1 = b0 + wn, bh + wn, b1 + wn
-        q2 = (h / 2) * b0
-        k2 = torch.baddbmm(bh, q2, maps.MhT)
-        q3 = (h / 2) * k2
-        k3 = torch.baddbmm(bh, q3, maps.MhT)
-        q4 = h * k3
-        k4 = torch.baddbmm(b1, q4, maps.M1T)
-        c = ((h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)).reshape(L, sub, nb, n)
-        q = torch.stack([q2, q3, q4], 2).reshape(N, nb, 3 * n)
+        if grad:
+            q2 = (h / 2) * b0
+            k2 = torch.baddbmm(bh, q2, maps.MhT)
+            q3 = (h / 2) * k2
+            k3 = torch.baddbmm(bh, q3, maps.MhT)
+            q4 = h * k3
+            k4 = torch.baddbmm(b1, q4, maps.M1T)
+            c = ((h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)).reshape(L, sub, nb, n)
+            q = torch.stack([q2, q3, q4], 2).reshape(N, nb, 3 * n)
+        else:
+            qb = b0.new_empty(N, nb, 3, n)
+            q2, q3, q4 = qb.unbind(2)
+            torch.mul(b0, h / 2, out=q2)
+            k2 = torch.baddbmm(bh, q2, maps.MhT)
+            torch.mul(k2, h / 2, out=q3)
+            k3 = torch.baddbmm(bh, q3, maps.MhT)
+            torch.mul(k3, h, out=q4)
+            k4 = torch.baddbmm(b1, q4, maps.M1T)
+            c = torch.add(b0, k2, alpha=2).add_(k3, alpha=2).add_(k4).mul_(h / 6).reshape(L, sub, nb, n)
+            q = qb.reshape(N, nb, 3 * n)
     PhiT = maps.PhiT
     rc = None                                  # offsets of the composed sample maps, x_{s+1} = x_s Pc_s' + rc_s
     if c is not None:
