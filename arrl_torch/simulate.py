@@ -793,7 +793,7 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # addition as one batched product per tile (_SineTiles). Measured for 1024 consensus explorations:
 # docs/theory.md, section 4, and benchmarks/simulation.py.
 
-_TILE_SYSTEM_SAMPLES = 2560          # (system, sample) pairs per tile
+_TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
 _TILE_SYSTEMS = 128                  # systems per tile, at most
 _SINE_TABLE = 32                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
 
