@@ -933,6 +933,7 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
     W4 = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
     a_idx, b_idx = sym_pairs(n, device)
     out = _TileOutputs(grad, Bt)
+    work: dict = {}                                        # tile buffers reused from tile to tile (no autograd)
     for b0 in range(0, Bt, Bc):
         b1 = min(Bt, b0 + Bc)
         nb = b1 - b0
@@ -955,8 +956,8 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             xb = x_next
             if not (integrals or record_stages):
                 continue
-            Y, U = _tile_stage_buffer(maps, xs, q, u0g, Lb, sub, grad)                     # (nb, L, sub, 4, n | m)
-            y = Y.permute(1, 2, 3, 0, 4)                                                   # (L, sub, 4, nb, n)
+            Y, U = _tile_stage_buffer(maps, xs, q, u0g, Lb, sub, grad, work)           # (nb, L, sub, 4, n+1 | m)
+            y = Y.permute(1, 2, 3, 0, 4)[..., :n]                                          # (L, sub, 4, nb, n)
             if record_stages or maps.kind == "general":
                 Zg = _tile_stage_values(maps, y, u0g, K, Lb, sub, n, m)                    # (nb, L, sub, 4, d)
                 if record_stages:
@@ -1094,11 +1095,12 @@ def _tile_integrals_general(Z, W4, n: int, m: int):
             quad[..., n, n:n + m], quad[..., n, n + m:])
 
 
-def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: bool):
-    """The stage arguments ``Y : (nb, L, sub, 4, n)`` and the probe at the stages ``U : (nb, L, sub, 4, m)`` (or
-    None) of a tile, system-major, from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets
-    ``q : (L sub, nb, 3 n)`` (or None) and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None).
-    Without autograd the values are written in place (no concatenations)."""
+def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: bool, work: Optional[dict] = None):
+    """The stage arguments ``Y : (nb, L, sub, 4, n + 1)`` (a last column of ones: the products with it are the
+    plain integrals) and the probe at the stages ``U : (nb, L, sub, 4, m)`` (or None) of a tile, system-major,
+    from the step-start states ``xs : (L, sub, nb, n)``, the stage offsets ``q : (L sub, nb, 3 n)`` (or None)
+    and the probe on the tile's stage grid ``u0g : (G, nb, m)`` (or None). Without autograd the values are
+    written in place into buffers kept in ``work`` from tile to tile (the column of ones written once)."""
     _, _, nb, n = xs.shape
     N = L * sub
     x2, PT = xs.reshape(N, nb, n), maps.PT.reshape(N, n, 3 * n)
@@ -1108,25 +1110,25 @@ def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: boo
     u0s = None if u0g is None else [u0g[off:off + 2 * N:2].reshape(L, sub, nb, -1).permute(2, 0, 1, 3)
                                     for off in (0, 1, 1, 2)]
     if grad:
-        Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(3, 0, 1, 2, 4).contiguous()
+        Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(3, 0, 1, 2, 4)
+        Y = torch.cat([Y, torch.ones_like(Y[..., :1])], -1)
         return Y, None if u0s is None else torch.stack(u0s, 3)
-    Y = xs.new_empty(nb, L, sub, 4, n)
-    Ys = Y.permute(1, 2, 3, 0, 4)                                                        # (L, sub, 4, nb, n)
-    Ys[:, :, 0].copy_(xs)
-    Ys[:, :, 1:].copy_(y234)
+    work = {} if work is None else work
+    Y = work.get(("Y", nb, L))
+    if Y is None:
+        Y = work[("Y", nb, L)] = xs.new_empty(nb, L, sub, 4, n + 1)
+        Y[..., n].fill_(1.0)
+    Ys = Y.permute(1, 2, 3, 0, 4)                                                        # (L, sub, 4, nb, n + 1)
+    Ys[:, :, 0, :, :n].copy_(xs)
+    Ys[:, :, 1:, :, :n].copy_(y234)
     U = None
     if u0s is not None:
-        U = xs.new_empty(nb, L, sub, 4, u0g.shape[-1])
+        U = work.get(("U", nb, L))
+        if U is None:
+            U = work[("U", nb, L)] = xs.new_empty(nb, L, sub, 4, u0g.shape[-1])
         for i, v in enumerate(u0s):
             U[:, :, :, i].copy_(v)
     return Y, U
-
-
-def _kron_eye(w: torch.Tensor, d: int) -> torch.Tensor:
-    """``w (x) I_d : (*b, T d, d)`` for weights ``w : (*b, T)``: ``Z (w (x) I)`` sums ``w_t z_t`` over the ``T`` rows of
-    ``Z : (T, d)`` flattened to ``(T d,)``, as one dense GEMM (a batched mat-vec per pair is far slower)."""
-    eye = torch.eye(d, dtype=w.dtype, device=w.device)
-    return (w[..., :, None, None] * eye).reshape(*w.shape[:-1], w.shape[-1] * d, d)
 
 
 def _mm(a: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
@@ -1137,33 +1139,31 @@ def _mm(a: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
 
 def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
     """``(Ixx (full n x n), Ixu, Ixpsi, Ix, Iu, Ipsi)`` of the pairs ``(nb, L)`` of a tile whose camouflage is none,
-    constant or scalar, from the stage arguments ``Y`` and the probe at the stages ``U`` (or None)
-    (:func:`_tile_stage_buffer`), without forming ``u`` and ``psi``: with ``u = u0 - K y`` and
-    ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and ``int x psi' = (int f x x') F0'``. RK4's
-    weights ``w`` (and ``w f``) are folded into one factor of each batched product (``[w y]' y``, ``[w f y]' y``,
-    ``u0' [w y]``)."""
+    constant or scalar, from the stage arguments with a column of ones ``Y = [y, 1]`` and the probe at the
+    stages ``U`` (or None) (:func:`_tile_stage_buffer`), without forming ``u`` and ``psi``: with ``u = u0 - K y``
+    and ``psi = f(t) F0 y``, ``int x u' = int x u0' - (int x x') K'`` and ``int x psi' = (int f x x') F0'``.
+    RK4's weights ``w`` (and ``w f``) enter the left factor of each batched product, ``[w Y]' Y`` (the products
+    and ``int x``), ``[w f Y]' Y`` and ``[w Y]' U``."""
     nb, L, sub = Y.shape[:3]
-    T = 4 * sub
-    Wn = W4.repeat(sub).repeat_interleave(n)                                              # (T n,)
-    Yw = (Y.reshape(L * nb, T * n) * Wn).reshape(L * nb, T, n)
-    Yc = Y.reshape(L * nb, T, n)
-    YY = torch.bmm(Yw.transpose(1, 2), Yc).reshape(nb, L, n, n)
-    # plain integrals as one 2-D GEMM each: sum_t w_t y_t = Y (w (x) I)
-    Ix = (Y.reshape(L * nb, T * n) @ _kron_eye(W4.repeat(sub), n)).reshape(nb, L, n)
+    T, n1 = 4 * sub, n + 1
+    Wn = W4.repeat(sub).repeat_interleave(n1)                                             # (T (n+1),)
+    Yw = (Y.reshape(L * nb, T * n1) * Wn).reshape(L * nb, T, n1)
+    Yc = Y.reshape(L * nb, T, n1)
+    G = torch.bmm(Yw.transpose(1, 2), Yc).reshape(nb, L, n1, n1)
+    YY, Ix = G[..., :n, :n], G[..., n, :n]
     Ixpsi = Ipsi = None
     if maps.kind == "scalar":
-        Wf = (maps.f_stage * W4).reshape(L, T).repeat_interleave(n, -1)                   # (L, T n)
-        Yf = (Y.reshape(nb, L, T * n) * Wf).reshape(L * nb, T, n)
+        Wf = (maps.f_stage * W4).reshape(L, T).repeat_interleave(n1, -1)                  # (L, T (n+1))
+        Yf = (Y.reshape(nb, L, T * n1) * Wf).reshape(L * nb, T, n1)
+        Gf = torch.bmm(Yf.transpose(1, 2), Yc).reshape(nb, L, n1, n1)
         F0T = maps.F0.transpose(0, 1)
-        Ixpsi = _mm(torch.bmm(Yf.transpose(1, 2), Yc).reshape(nb, L, n, n), F0T)
-        Ipsi = _mm((Yf.reshape(L * nb, T * n) @ _kron_eye(torch.ones_like(W4).repeat(sub), n)).reshape(nb, L, n), F0T)
+        Ixpsi, Ipsi = _mm(Gf[..., :n, :n], F0T), _mm(Gf[..., n, :n], F0T)
     elif maps.kind == "const":
         F0T = maps.F0.transpose(0, 1)
         Ixpsi, Ipsi = _mm(YY, F0T), _mm(Ix, F0T)
     if U is not None:
-        Uc = U.reshape(L * nb, T, m)
-        Ixu = torch.bmm(Yw.transpose(1, 2), Uc).reshape(nb, L, n, m)
-        Iu = (U.reshape(L * nb, T * m) @ _kron_eye(W4.repeat(sub), m)).reshape(nb, L, m)
+        GU = torch.bmm(Yw.transpose(1, 2), U.reshape(L * nb, T, m)).reshape(nb, L, n1, m)
+        Ixu, Iu = GU[..., :n, :], GU[..., n, :]
         if K is not None:
             KT = K.transpose(0, 1)
             Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
