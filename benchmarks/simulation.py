@@ -1,6 +1,6 @@
 """Throughput of the consensus exploration: a batch of 1024 systems against one, side by side in one process.
 
-    python benchmarks/simulation.py --out DIR [--threads 1] [--batch 1024] [--substeps 10] [--repeat 3]
+    python benchmarks/simulation.py --out DIR [--threads 1] [--batch 1024] [--substeps 10] [--repeat 3] [--profile]
 
 The exploration of the consensus study: the consensus plant, x0 of the set-up (the batch: x0 plus seeded
 perturbations), a 20-sine probe per system (1-100 rad/s, its own seed each), the paper's camouflage,
@@ -9,7 +9,9 @@ integral recorded. Times are wall-clock (``*_s``) and process CPU (``*_cpu_s``, 
 process's peak resident memory after each size (monotone: the larger batch runs last), ``rss_before_mb`` the
 resident memory before the first run. ``ratio`` = time(batch) / time(1): the target is at most 3.
 
-Writes ``DIR/results.json`` and prints it.
+Writes ``DIR/results.json`` and prints it; ``--profile`` also prints the operators that take the time of one
+run of the large batch (torch.profiler, self CPU time, grouped by input shape) and writes ``DIR/profile.txt``.
+Where the time goes and what arithmetic remains: docs/theory.md, section 4.
 """
 from __future__ import annotations
 
@@ -61,6 +63,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--substeps", type=int, default=10)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--profile", action="store_true", help="profile one run of the large batch")
     args = ap.parse_args(argv)
     set_threads(args.threads)
     warning = load_check()
@@ -78,7 +81,23 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps({k: v for k, v in res.items() if k != "provenance"}, indent=2))
+    if args.profile:
+        table = profile_batch(args.batch, args.substeps)
+        (args.out / "profile.txt").write_text(table + "\n")
+        print(table)
     return res
+
+
+def profile_batch(batch: int, substeps: int, rows: int = 25) -> str:
+    """The operators of one exploration of ``batch`` systems by self CPU time (torch.profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+    from arrl_torch import simulate
+    system, x0, kw = exploration(batch, substeps)
+    simulate(system, x0, **kw)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        simulate(system, x0, **kw)
+    return prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=rows,
+                                                              max_name_column_width=24, max_shapes_column_width=60)
 
 
 if __name__ == "__main__":
