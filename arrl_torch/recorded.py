@@ -535,7 +535,7 @@ def _hold_corrected(t, x, s, w, interp, Xn, held, terms):
     dx = x[..., 1:, :] - x[..., :-1, :]
     for _ in range(2):
         Z = torch.cat([_wsum(Xn, w), Iv], -1)                                   # (*b, S, n + m)
-        Theta = torch.linalg.lstsq(Z, dx).solution
+        Theta = torch.linalg.lstsq(Z, dx, driver="gels").solution               # reproducible (not gelsy)
         Ac, Bh = Theta[..., :n, :].transpose(-1, -2), Theta[..., n:, :].transpose(-1, -2)
         ABh = Ac @ Bh
         Xn = Xs + torch.einsum("...sgm,...nm->...sgn", r1, Bh)
@@ -546,7 +546,7 @@ def _hold_corrected(t, x, s, w, interp, Xn, held, terms):
 
 def _feedback_correction(z: torch.Tensor, x: torch.Tensor, dX: torch.Tensor) -> torch.Tensor:
     """``G dX`` with ``G : (*b, c, n)`` the least-squares fit ``z_j ~ G x_j`` over the samples."""
-    G = torch.linalg.lstsq(x, z).solution.transpose(-1, -2)
+    G = torch.linalg.lstsq(x, z, driver="gels").solution.transpose(-1, -2)     # reproducible (not gelsy)
     return torch.einsum("...sgn,...cn->...sgc", dX, G)
 
 
