@@ -182,7 +182,8 @@ class _Factored:
         RDu = RD[..., :, f + p:].reshape(*batch, d, n, m)
         self.R = R
         # Coefficient of K_{k+1}[c, d'] from int u'RK x: -2 (R U_i')[c, d'].
-        self.C_U = (-2 * torch.einsum("...ce,...ide->...cdi", R.expand(*batch, m, m), RDu)).reshape(*batch, m, n * d)
+        # (one product with a permuted copy of the small R_D block; einsum would permute the larger result)
+        self.C_U = -2 * (R.expand(*batch, m, m) @ RDu.permute(*range(len(batch)), -1, -2, -3).reshape(*batch, m, n * d))
         self.RF = RD[..., :f, :f]
         # Rank of the fixed block: decided lazily (_fixed_rank), or by rank_check's condition estimate of the
         # iteration matrix, which bounds the fixed block's (its columns are a subset).
@@ -228,18 +229,25 @@ class _Factored:
 
     def matrices(self, K: torch.Tensor, Q: torch.Tensor):
         """K-columns ``(*b, d, nm)`` and right-hand side ``(*b, d)`` of the iteration at ``K_k = K``."""
-        n, m, d = self.n, self.m, self.d
+        entry = self._entry(K, Q)
+        return entry[2], entry[3]
+
+    def _entry(self, K: torch.Tensor, Q: torch.Tensor):
+        """``(key, (K, Q), A, r, store)`` for the iteration at ``K_k = K``; ``store`` (a dict) keeps the
+        factorisation of the K-problem at this ``K`` (outside autograd), so that the rank check, the first
+        iteration, the last iteration and the error estimate factor each matrix once."""
         # The last iteration, the residual and the error estimate all use the matrices at the same K: the
         # last pair is kept (outside autograd only; keyed by the storage, layout and version of K and Q, which the
         # cache keeps alive, so a detached view of the same K hits).
         key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
         cache = self.__dict__.get("_last")
         if cache is not None and cache[0] == key:
-            return cache[2], cache[3]
+            return cache
         A, r = self._matrices(K, Q)
+        entry = (key, (K, Q), A, r, {})
         if not (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
-            self._last = (key, (K, Q), A, r)
-        return A, r
+            self._last = entry
+        return entry
 
     def _matrices(self, K: torch.Tensor, Q: torch.Tensor):
         n, m, d = self.n, self.m, self.d
@@ -260,7 +268,8 @@ class _Factored:
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
-        A, r = self.matrices(K, Q)
+        entry = self._entry(K, Q)
+        A, r = entry[2], entry[3]
         r = r.unsqueeze(-1)
         A_top, r_top = A[..., :f, :], r[..., :f, :]
         A_bot, r_bot = A[..., f:, :], r[..., f:, :]
@@ -268,8 +277,8 @@ class _Factored:
             U0t = self.U0.transpose(-1, -2)
             A_bot, r_bot = torch.cat([U0t @ A_top, A_bot], -2), torch.cat([U0t @ r_top, r_bot], -2)
         # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
-        # well-conditioned batch outside autograd (_lstsq).
-        k = self._lstsq(A_bot, r_bot)                                             # (*b, nm, 1)
+        # well-conditioned batch outside autograd; the factorisation is kept with the matrices (_solve_bot).
+        k = self._solve_bot(A_bot, r_bot, entry[4] if self.full_rank_F else None)   # (*b, nm, 1)
         rest = r_top - A_top @ k
         if self.full_rank_F:
             theta = torch.linalg.solve_triangular(self.RF, rest, upper=True)
@@ -306,6 +315,40 @@ class _Factored:
                     return x + dx
         return torch.linalg.lstsq(A, r, driver="gels").solution
 
+    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict]) -> torch.Tensor:
+        """Least-squares solution ``(*b, nm, k)`` of the K-problem ``A x = r``, ``A : (*b, rows, nm)``.
+
+        Outside autograd the factorisation of ``A`` is kept in ``store`` (the cache entry of the matrices at
+        this ``K``) and reused for a second right-hand side (the error estimate) or by the first iteration
+        after the rank check. Householder QR (``geqrf``, ``ormqr``, a triangular solve: LAPACK's ``gels``
+        in three calls) unless the batch qualifies for the normal equations (see :meth:`_lstsq`), which are
+        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``."""
+        if store is None or (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
+            return self._lstsq(A, r)
+        nm = A.shape[-1]
+        if "qr" not in store and self.normal_ok and A.shape[:-2].numel() >= NORMAL_MIN_BATCH:
+            if "chol" not in store:
+                At = A.transpose(-1, -2)
+                Lc, info = torch.linalg.cholesky_ex(At @ A)
+                store["chol"] = None if bool(info.any()) else Lc
+            Lc = store["chol"]
+            if Lc is not None:
+                # Matrix-vector products as row-vector products (much faster batched on CPU): A'v = (v'A)'.
+                At = A.transpose(-1, -2)
+                rt = r.transpose(-1, -2)
+                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                for _ in range(2):
+                    dx = torch.cholesky_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
+                    x = x + dx
+                if bool((torch.linalg.vector_norm(dx, dim=(-2, -1))
+                         <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
+                    return x
+        if "qr" not in store:
+            store["qr"] = torch.geqrf(A)
+        hh, tau = store["qr"]
+        c = torch.ormqr(hh, tau, r, left=True, transpose=True)[..., :nm, :]
+        return torch.linalg.solve_triangular(hh[..., :nm, :], c, upper=True)
+
     def data_rank(self) -> int:
         """Rank of the paper's data condition matrix ``[Ixx Ixu]`` (minimum over the batch)."""
         s_data = torch.linalg.svdvals(self.RD[..., :, self.f:].detach())
@@ -326,14 +369,18 @@ class _Factored:
         """Rank, column count and condition number of the iteration matrix at ``K0`` (``P``, ``K`` columns,
         camouflage columns projected out)."""
         p, f = self.p, self.f
-        A, _ = self.matrices(K0.detach(), Q.detach())
-        A = A.detach()
+        entry = self._entry(K0.detach(), Q.detach())
+        A = entry[2].detach()
         RD = self.RD.detach()
         if not self.use_psi:
             # G = [R_D[:, :p], A] has zeros below row p in its first p columns (R_D is upper triangular), so its
             # triangular factor is [[R_D[:p, :p], A[:p]], [0, qr(A[p:])]]: only the (d - p) x nm block is
-            # factored (d - p = p + nm >= nm rows).
-            R2 = torch.linalg.qr(A[..., p:, :], mode="r")[1]
+            # factored (d - p = p + nm >= nm rows). A[p:] is the first iteration's K-problem (f = p): its
+            # Householder factor is kept for it (used only when the fixed block is regular).
+            hh2, tau2 = torch.geqrf(A[..., p:, :])
+            if not A.requires_grad:
+                entry[4]["qr"] = (hh2, tau2)
+            R2 = hh2[..., :A.shape[-1], :].triu()
             top = torch.cat([RD[..., :p, :p], A[..., :p, :]], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
@@ -388,8 +435,8 @@ class _Factored:
         hh = hh.detach().expand(*shape, *hh.shape[-2:])
         tau = tau.detach().expand(*shape, tau.shape[-1])
         g = torch.ormqr(hh, tau, e.unsqueeze(-1), left=True, transpose=True)[..., :self.d, :]   # Q_D' e
-        A, _ = self.matrices(K_prev, Q)
-        dk = self._lstsq(A[..., f:, :], g[..., f:, :]).squeeze(-1)
+        entry = self._entry(K_prev, Q)
+        dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
@@ -400,16 +447,22 @@ def _cond_estimate(Rt: torch.Tensor, iters: int = 12) -> torch.Tensor:
     q = Rt.shape[-1]
     g = torch.Generator(device=Rt.device).manual_seed(2024)
     x = torch.randn(*Rt.shape[:-2], q, 1, generator=g, dtype=Rt.dtype, device=Rt.device)
-    y = x.clone()
+    y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
+    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: the iterates are normalised only
+    # every third step (the directions are those of the step-by-step normalised iteration). An overflow
+    # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
+    scale = Rt.abs().amax((-2, -1), keepdim=True)
+    Rt = Rt / torch.where(scale > 0, scale, torch.ones_like(scale))
     Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt)
     Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
-    for _ in range(iters):
+    for i in range(iters):
         x = (x @ Rh) @ Rt
-        x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
         y = torch.linalg.solve_triangular(Rs, torch.linalg.solve_triangular(Rsh, y, upper=False), upper=True)
-        y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
+        if i % 3 == 2 or i == iters - 1:
+            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
+            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
     smax = torch.linalg.vector_norm(x @ Rh, dim=(-2, -1))
     smin = 1.0 / torch.linalg.vector_norm(torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
     cond = smax / smin
