@@ -162,7 +162,8 @@ class _Factored:
         if mode == "r":
             # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
             hh, tau = torch.geqrf(D)
-            RD = hh[..., :d, :].triu()                                            # (*b, d, d)
+            # (a select with a cached mask: triu on geqrf's column-major output is about three times slower)
+            RD = torch.where(_upper_mask(d, hh.device), hh[..., :d, :], 0.0)       # (*b, d, d)
             self.householder = (hh, tau)
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
@@ -380,7 +381,7 @@ class _Factored:
             hh2, tau2 = torch.geqrf(A[..., p:, :])
             if not A.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
-            R2 = hh2[..., :A.shape[-1], :].triu()
+            R2 = torch.where(_upper_mask(A.shape[-1], hh2.device), hh2[..., :A.shape[-1], :], 0.0)
             top = torch.cat([RD[..., :p, :p], A[..., :p, :]], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
@@ -438,6 +439,17 @@ class _Factored:
         entry = self._entry(K_prev, Q)
         dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
+
+
+_MASKS: dict = {}
+
+
+def _upper_mask(d: int, device) -> torch.Tensor:
+    """``(d, d)`` bool mask of the upper triangle (cached per size and device)."""
+    key = (d, str(device))
+    if key not in _MASKS:
+        _MASKS[key] = torch.ones(d, d, dtype=torch.bool, device=device).triu()
+    return _MASKS[key]
 
 
 def _cond_estimate(Rt: torch.Tensor, iters: int = 12) -> torch.Tensor:
@@ -555,26 +567,22 @@ def model_stability(data: IntervalData, K0: torch.Tensor, *, safety: float = 10.
     return {"status": status, "abscissa": absc, "margin": margin, "radius": radius}
 
 
-def _check_pd(P: torch.Tensor, k: int, hint: str = "", q_definite: bool = True):
-    """Raise StabilityError for the batch elements whose ``P_k`` is not positive (semi-)definite."""
-    ev = torch.linalg.eigvalsh(0.5 * (P + P.transpose(-1, -2)).detach())
-    lo, hi = ev[..., 0], ev[..., -1].abs()
-    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
-    if bool(bad.any()):
-        worst = float(lo[bad].min()) if lo[bad].numel() else float(lo.min())
-        where = _where(bad)
-        if k == 0:
-            raise StabilityError(
-                f"K0 does not stabilise the plant{where}: the policy evaluation P_0 from the data is not positive "
-                f"definite (smallest eigenvalue {worst:.3e}), and the model fitted to the same data does not "
-                f"prove A - B K0 Hurwitz. Policy iteration needs A - B K0 Hurwitz: supply a "
-                f"stabilising K0 (an existing stabiliser of the plant, or one designed from data, see "
-                f"arrl_torch.stabilize), or start from value iteration (arrl_torch.learn_value_iteration)" + hint)
+def _raise_pd(bad: torch.Tensor, lo: torch.Tensor, k: int, hint: str = ""):
+    """Raise StabilityError for the batch elements ``bad`` whose ``P_k`` is not positive (semi-)definite
+    (``lo`` : (*batch,) the smallest eigenvalues, NaN for a non-finite ``P_k``)."""
+    worst = float(lo[bad].min()) if lo[bad].numel() else float(lo.min())
+    where = _where(bad)
+    if k == 0:
         raise StabilityError(
-            f"iteration {k}: P_{k} from the data is not positive definite{where} (smallest eigenvalue "
-            f"{worst:.3e}); K_{k} does not stabilise the plant. The data are too noisy or too weakly exciting for "
-            f"policy iteration: use longer intervals, more data or a noise-robust estimator" + hint)
-    return ~bad
+            f"K0 does not stabilise the plant{where}: the policy evaluation P_0 from the data is not positive "
+            f"definite (smallest eigenvalue {worst:.3e}), and the model fitted to the same data does not "
+            f"prove A - B K0 Hurwitz. Policy iteration needs A - B K0 Hurwitz: supply a "
+            f"stabilising K0 (an existing stabiliser of the plant, or one designed from data, see "
+            f"arrl_torch.stabilize), or start from value iteration (arrl_torch.learn_value_iteration)" + hint)
+    raise StabilityError(
+        f"iteration {k}: P_{k} from the data is not positive definite{where} (smallest eigenvalue "
+        f"{worst:.3e}); K_{k} does not stabilise the plant. The data are too noisy or too weakly exciting for "
+        f"policy iteration: use longer intervals, more data or a noise-robust estimator" + hint)
 
 
 def _perturbed_error(data: IntervalData, R, Q, K, algorithm, eta, batch, rank_rtol, steps: int = 2):
@@ -622,7 +630,9 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     algorithm : ``"alg1"``, ``"alg2"`` or ``"reduced"`` (see module docstring)
     tol : float, stop when ``delta_k = max ||P_k - P_{k-1}||_F / ||P_k||_F < tol`` (over the batch), or when
         ``delta_k < 1e-7`` has stopped decreasing (``delta_k > delta_{k-1} / 2``): the rounding floor of an
-        ill-conditioned problem, below which iterating does not improve ``K``
+        ill-conditioned problem, below which iterating does not improve ``K``; or when ``delta_k < 1e-7`` and
+        the observed contraction ``theta = delta_k / delta_{k-1}`` bounds the remaining change,
+        ``theta / (1 - theta) delta_k < tol``
     max_iter : int >= 1, maximum number of iterations
     grad_steps : int
         With autograd on, the iterations run without grad to convergence and the last ``grad_steps``
@@ -762,46 +772,69 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             ". Note: these data carry a camouflage record, which algorithm='alg1' ignores; "
             "use algorithm='reduced' or 'alg2'")
     Ks, Ps = [K0.detach()], []
-    pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
     el_conv = torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
         for it in range(1, max_iter + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
-            ev = torch.linalg.eigvalsh(0.5 * (P + P.transpose(-1, -2)).detach())
-            lo, hi = ev[..., 0], ev[..., -1].abs()
-            bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
-            if it == 1 and bool(bad.any()):
-                # P_0 alone is not proof: ask the model fitted to the same data.
-                if stab is None:
-                    stab = model_stability(data, K0)
-                proven = bad & (stab["status"] > 0)
-                if check_stability and bool(proven.any()) and bool((lo[proven] < -1e-6 * hi[proven]).any()):
-                    raise ConditioningError(
-                        f"{what}: P_0 from the data is indefinite{_where(proven)} although the model fitted to "
-                        f"the same data shows A - B K0 Hurwitz: the interval data are inconsistent (noise or "
-                        f"integration error) relative to their conditioning. Use exact integrals (more "
-                        f"substeps), more intervals or a noise-robust estimator")
-                bad = bad & ~proven
-            if check_stability and bool(bad.any()):
-                _check_pd(P, it - 1, hint, q_definite)
-            pd_ok = pd_ok & ~bad
             Ks.append(K.detach())
             Ps.append(P.detach())
             if P_prev is not None:
+                # (a NaN entry makes d_el and delta NaN: every comparison below is then false, as for inf)
                 d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
-                d_el = torch.where(torch.isfinite(d_el), d_el, torch.full_like(d_el, float("inf")))
                 delta = float(d_el.max())
                 el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
                 # Converged, or stalled at the data's precision floor (Newton's quadratic decrease has
-                # stopped: the iterates only wander by the rounding error amplified by cond(Theta)).
-                if delta < tol or (delta < STALL_TOL and delta > STALL_RATIO * delta_prev):
+                # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
+                # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
+                # the distance to the limit is at most theta / (1 - theta) delta (docs/theory.md, section 5).
+                theta = delta / delta_prev
+                if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
+                                                          or theta / (1 - theta) * delta < tol)):
                     converged = True
                     el_conv = torch.ones_like(el_conv)
                     break
                 delta_prev = delta
             P_prev = P
+    # Positive definiteness of every P_k, decided after the loop by one batched eigenvalue call: the findings and
+    # messages are those of a check after each iteration (the first offending k is reported), the iterations
+    # after it only cost time. A non-finite P_k counts as not positive definite.
+    P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
+    fin = torch.isfinite(P_hist).flatten(-2).all(-1)
+    all_fin = bool(fin.all())
+    eye_n = torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)
+    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(fin[..., None, None], P_hist, eye_n))
+    lo, hi = ev[..., 0], ev[..., -1].abs()
+    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
+    if not all_fin:
+        bad = bad | ~fin
+        lo = torch.where(fin, lo, torch.full_like(lo, float("nan")))
+    if bool(bad.any()):
+        bad = list(bad.unbind(-1))
+        lo0, hi0 = lo[..., 0], hi[..., 0]
+        if bool(bad[0].any()):
+            # P_0 alone is not proof: ask the model fitted to the same data.
+            if stab is None:
+                stab = model_stability(data, K0)
+            proven = bad[0] & (stab["status"] > 0)
+            if check_stability and bool(proven.any()) and bool((lo0[proven] < -1e-6 * hi0[proven]).any()):
+                raise ConditioningError(
+                    f"{what}: P_0 from the data is indefinite{_where(proven)} although the model fitted to "
+                    f"the same data shows A - B K0 Hurwitz: the interval data are inconsistent (noise or "
+                    f"integration error) relative to their conditioning. Use exact integrals (more "
+                    f"substeps), more intervals or a noise-robust estimator")
+            raw0 = bad[0]
+            bad[0] = bad[0] & ~proven
+        else:
+            raw0 = bad[0]
+        if check_stability:
+            for k, b in enumerate(bad):
+                if bool(b.any()):
+                    _raise_pd(raw0 if k == 0 else b, lo[..., k], k, hint)
+        pd_ok = ~torch.stack(bad, -1).any(-1)
+    else:
+        pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
     if needs_grad:
         K = K.detach()
         for j in range(max(grad_steps, 1)):
@@ -839,7 +872,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                       f"the iteration did not converge or K is not finite there (LearnResult.ok)",
                       AccuracyWarning, stacklevel=2)
     converged = converged and bool((pd_ok & finite).all())
-    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=torch.stack(Ps, -3),
+    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
                        iterations=it, converged=converged, residual=rel, rank=rank,
                        required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est, ok=ok,
                        element_converged=el_conv, stability=stab)

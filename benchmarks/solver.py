@@ -80,7 +80,9 @@ def bench_iterations(sizes, substeps, repeat):
         Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
         Q, R, K0 = _validate(data, Q, R, None, "alg1")
         t_setup, fac = best_of(lambda: _Factored(data, R, "alg1"), max(1, repeat // 2))
-        t_fact, _ = best_of(lambda: fac.step(K0, Q), repeat)
+        # A fresh K each call: the factored solver keeps the matrices and their factorisation at the last K,
+        # which a repeated call at the same K would reuse (not an iteration).
+        t_fact, _ = best_of(lambda: fac.step(K0.clone(), Q), repeat)
         t_ref, _ = best_of(lambda: reformed_iteration(data, Q, R, K0), repeat)
         row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, reformed_iteration_s=t_ref,
                    factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact)
@@ -140,10 +142,10 @@ def profile_learn(n, m, substeps, repeat):
     out = {}
     out["data_qr_s"], _ = best_of(lambda: torch.geqrf(D), repeat)
     out["factor_s"], fac = best_of(lambda: _Factored(data, R, "alg1"), repeat)
-    out["rank_check_s"], _ = best_of(lambda: fac.rank_check(K0, Q), repeat)
-    out["iteration_s"], (P, K, _, _) = best_of(lambda: fac.step(K0, Q), repeat)
+    # Fresh K each call, so the kept matrices and factorisations at the last K do not hide the cost.
+    out["rank_check_s"], _ = best_of(lambda: fac.rank_check(K0.clone(), Q), repeat)
+    out["iteration_s"], (P, K, _, _) = best_of(lambda: fac.step(K0.clone(), Q), repeat)
     K1 = K
-    # Fresh K each call, so the kept last-iteration matrices do not hide the cost.
     out["residual_s"], _ = best_of(lambda: fac.residual(K0.clone(), Q, K1), repeat)
     g = torch.Generator().manual_seed(0)
     eta = torch.tensor(1e-9, dtype=T)
