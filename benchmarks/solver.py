@@ -6,6 +6,10 @@
 data QR) and batch 1024 (throughput), with fewer repeats for the large cases.
 
 Writes ``DIR/results.json``. Every ratio is measured in this process, side by side with its baseline.
+The ``*_floor`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
+one bare least-squares solve of the K-problem (Householder QR, ``Q'r``, a triangular solve), with no rank
+check, error estimate or validation; iterations are always timed at a fresh ``K`` (the solver keeps the
+matrices and their factorisation at the last ``K``, which a repeated call at the same ``K`` would reuse).
 Both sides run single-threaded (torch and BLAS, ``--threads`` to change): the problems are small, and on a
 shared 2-core machine a thread pool mostly measures contention.
 """
@@ -132,6 +136,14 @@ def bench_learn_vs_qr(sizes, substeps, repeat):
     return out
 
 
+def _bare_solve(A, r=None):
+    """Least squares of ``A`` (*b, rows, q) by geqrf, ormqr and a triangular solve (a right-hand side of ones)."""
+    hh, tau = torch.geqrf(A)
+    r = torch.ones(*A.shape[:-1], 1, dtype=A.dtype) if r is None else r
+    c = torch.ormqr(hh, tau, r, left=True, transpose=True)[..., :A.shape[-1], :]
+    return torch.linalg.solve_triangular(hh[..., :A.shape[-1], :], c, upper=True)
+
+
 def profile_learn(n, m, substeps, repeat):
     """Where one learn's time goes at ``(n, m)`` (Algorithm 1): the data QR, the rank/condition check, one
     iteration, the residual and the first-order error estimate, each timed on its own (best of ``repeat``)."""
@@ -150,10 +162,16 @@ def profile_learn(n, m, substeps, repeat):
     g = torch.Generator().manual_seed(0)
     eta = torch.tensor(1e-9, dtype=T)
     out["error_estimate_s"], _ = best_of(lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g), repeat)
+    # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), at
+    # fresh matrices: with the data QR, the floor of any learner that factors the data once and solves one such
+    # problem per iteration, with no rank check, error estimate or validation.
+    A_bot = fac.matrices(K0, Q)[0][..., fac.f:, :]
+    out["kproblem_solve_s"], _ = best_of(lambda: _bare_solve(A_bot), repeat)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out["learn_s"], res = best_of(lambda: learn(data, Q, R, algorithm="alg1"), repeat)
     out["iterations"] = res.iterations
+    out["floor_s"] = out["data_qr_s"] + res.iterations * out["kproblem_solve_s"]
     print("  " + ", ".join(f"{k[:-2]} {v * 1e3:.2f} ms" if k.endswith("_s") else f"{k} {v}" for k, v in out.items()),
           flush=True)
     return out
@@ -175,8 +193,21 @@ def bench_batch(batches, repeat):
             warnings.simplefilter("ignore")
             t, res = best_of(lambda: learn(data, s["Q"], s["R"], s["K0"], algorithm="reduced"),
                              repeat if b <= 64 else max(1, repeat // 3))
-        out[b] = dict(wall_s=t, systems_per_s=b / t, iterations=res.iterations)
-        print(f"  batch {b:5d}: {t * 1e3:9.2f} ms, {b / t:10.1f} systems/s", flush=True)
+        # Per system: the batched data QR and one batched K-problem least squares (the floor of a factored
+        # learner is the first plus iterations x the second).
+        Qv, Rv, K0 = _validate(data, s["Q"], s["R"], s["K0"], "reduced")
+        fac = _Factored(data, Rv, "reduced", data.batch_shape)
+        D = fac.D
+        rq = repeat if b <= 64 else 1
+        t_qr, _ = best_of(lambda: torch.geqrf(D), rq)
+        A_bot = fac.matrices(K0.expand(b, *K0.shape[-2:]), Qv.expand(b, *Qv.shape[-2:]))[0][..., fac.f:, :]
+        t_k, _ = best_of(lambda: _bare_solve(A_bot), rq)
+        floor = t_qr + res.iterations * t_k
+        out[b] = dict(wall_s=t, systems_per_s=b / t, iterations=res.iterations, data_qr_s=t_qr,
+                      kproblem_solve_s=t_k, floor_s=floor)
+        print(f"  batch {b:5d}: {t * 1e3:9.2f} ms, {b / t:10.1f} systems/s (data QR {t_qr / b * 1e3:.3f} ms and "
+              f"K-problem solve {t_k / b * 1e3:.3f} ms per system; floor {floor / b * 1e3:.3f} ms per system)",
+              flush=True)
     return out
 
 
@@ -249,6 +280,11 @@ def main(argv=None):
         **{f"batch{b}_over_batch1_throughput": bt[b]["systems_per_s"] / bt[1]["systems_per_s"]
            for b in batches if b > 1},
         batch_largest=max(batches), learn_profile_n16=prof,
+        # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
+        # same baselines: the limits of the ratios above.
+        floor_over_care_n16=prof["floor_s"] / lc["care_s"], floor_over_qr_n16=prof["floor_s"] / lq[16]["qr_s"],
+        **{f"batch{b}_over_batch1_throughput_floor": (b / bt[b]["floor_s"]) / bt[1]["systems_per_s"]
+           for b in batches if b > 1},
         **{f"learn_over_qr_limit_n{k}": v["learn_over_qr"] for k, v in lq.items()},
         learn_vs_qr={str(k): v for k, v in lq.items()},
         iterations=it_rows, learn_vs_care=lc, batch_throughput={str(k): v for k, v in bt.items()},
@@ -257,7 +293,8 @@ def main(argv=None):
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in ("per_iteration_speedup_n16", "learn_over_care_n16",
                                               "batch64_over_batch1_throughput",
-                                              "batch1024_over_batch1_throughput")
+                                              "batch1024_over_batch1_throughput", "floor_over_care_n16",
+                                              "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor")
                       + tuple(f"learn_over_qr_limit_n{k}" for k in lq)}, indent=2))
     return results
 
