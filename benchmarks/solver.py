@@ -6,10 +6,11 @@
 data QR) and batch 1024 (throughput), with fewer repeats for the large cases.
 
 Writes ``DIR/results.json``. Every ratio is measured in this process, side by side with its baseline.
-The ``*_floor`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
-one bare least-squares solve of the K-problem (Householder QR, ``Q'r``, a triangular solve), with no rank
-check, error estimate or validation; iterations are always timed at a fresh ``K`` (the solver keeps the
-matrices and their factorisation at the last ``K``, which a repeated call at the same ``K`` would reuse).
+The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
+forming the K-problem and one bare least-squares solve of it (Householder QR, ``Q'r``, a triangular solve),
+with no rank check, error estimate, convergence test or validation (in the batch rows only the solve, so the
+batch floor is lower still). Iterations are always timed at a fresh ``K`` (the solver keeps the matrices and
+their factorisation at the last ``K``, which a repeated call at the same ``K`` would reuse).
 Both sides run single-threaded (torch and BLAS, ``--threads`` to change): the problems are small, and on a
 shared 2-core machine a thread pool mostly measures contention.
 """
@@ -162,16 +163,19 @@ def profile_learn(n, m, substeps, repeat):
     g = torch.Generator().manual_seed(0)
     eta = torch.tensor(1e-9, dtype=T)
     out["error_estimate_s"], _ = best_of(lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g), repeat)
-    # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), at
-    # fresh matrices: with the data QR, the floor of any learner that factors the data once and solves one such
-    # problem per iteration, with no rank check, error estimate or validation.
+    # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), and
+    # with the matrices of the iteration formed at a fresh K: with the data QR, the floor of any learner that
+    # factors the data once and forms and solves one such problem per iteration (no rank check, error estimate,
+    # convergence or definiteness test, validation).
     A_bot = fac.matrices(K0, Q)[0][..., fac.f:, :]
     out["kproblem_solve_s"], _ = best_of(lambda: _bare_solve(A_bot), repeat)
+    out["kproblem_form_solve_s"], _ = best_of(lambda: _bare_solve(fac._matrices(K0.clone(), Q)[0][..., fac.f:, :]),
+                                              repeat)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out["learn_s"], res = best_of(lambda: learn(data, Q, R, algorithm="alg1"), repeat)
     out["iterations"] = res.iterations
-    out["floor_s"] = out["data_qr_s"] + res.iterations * out["kproblem_solve_s"]
+    out["floor_s"] = out["data_qr_s"] + res.iterations * out["kproblem_form_solve_s"]
     print("  " + ", ".join(f"{k[:-2]} {v * 1e3:.2f} ms" if k.endswith("_s") else f"{k} {v}" for k, v in out.items()),
           flush=True)
     return out
