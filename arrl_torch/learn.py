@@ -799,9 +799,9 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                 # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
                 # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
                 # the distance to the limit is at most theta / (1 - theta) delta (docs/theory.md, section 5).
-                theta = delta / delta_prev
+                theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
                 if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
-                                                          or theta / (1 - theta) * delta < tol)):
+                                                          or (theta < 1 and theta / (1 - theta) * delta < tol))):
                     converged = True
                     el_conv = torch.ones_like(el_conv)
                     break
