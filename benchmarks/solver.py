@@ -287,6 +287,7 @@ def main(argv=None):
         # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
         # same baselines: the limits of the ratios above.
         floor_over_care_n16=prof["floor_s"] / lc["care_s"], floor_over_qr_n16=prof["floor_s"] / lq[16]["qr_s"],
+        per_iteration_speedup_floor_n16=n16["reformed_iteration_s"] / prof["kproblem_form_solve_s"],
         **{f"batch{b}_over_batch1_throughput_floor": (b / bt[b]["floor_s"]) / bt[1]["systems_per_s"]
            for b in batches if b > 1},
         **{f"learn_over_qr_limit_n{k}": v["learn_over_qr"] for k, v in lq.items()},
@@ -297,7 +298,8 @@ def main(argv=None):
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in ("per_iteration_speedup_n16", "learn_over_care_n16",
                                               "batch64_over_batch1_throughput",
-                                              "batch1024_over_batch1_throughput", "floor_over_care_n16",
+                                              "batch1024_over_batch1_throughput", "per_iteration_speedup_floor_n16",
+                                              "floor_over_care_n16",
                                               "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor")
                       + tuple(f"learn_over_qr_limit_n{k}" for k in lq)}, indent=2))
     return results
