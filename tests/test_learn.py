@@ -91,6 +91,50 @@ def test_factored_equals_paper_formulation(consensus):
     torch.testing.assert_close(K_fact, K_paper, rtol=1e-9, atol=1e-9)
 
 
+def _numpy_iteration(data, Q, R, K):
+    """One iteration as printed (Theta_k with Kronecker products, numpy's SVD-based lstsq): K_{k+1}."""
+    n, m = data.n, data.m
+    a, b = np.triu_indices(n)
+    Ixx = data.Ixx.numpy()
+    X = np.zeros((Ixx.shape[0], n, n))
+    X[:, a, b] = Ixx
+    X[:, b, a] = Ixx
+    Mxx = X.transpose(0, 2, 1).reshape(-1, n * n)                    # column-stacking vec
+    Mxu = data.Ixu.numpy().reshape(-1, n * m)                          # vec(U') = row-major flatten of U
+    K, Q, R = np.asarray(K), np.asarray(Q), np.asarray(R)
+    w = np.where(a == b, 1.0, 2.0)
+    Theta = np.hstack([data.dxx.numpy() * w, -2 * Mxx @ np.kron(np.eye(n), K.T @ R) - 2 * Mxu @ np.kron(np.eye(n), R)])
+    Phi = -Mxx @ (Q + K.T @ R @ K).T.reshape(-1)
+    sol = np.linalg.lstsq(Theta, Phi, rcond=None)[0]
+    p = n * (n + 1) // 2
+    return sol[p:p + n * m].reshape(n, m).T
+
+
+def test_kept_factorisation_follows_the_gain(consensus):
+    # The solver keeps the matrices and the QR of the last K (for the residual and the error estimate): an
+    # in-place change of K, or another K, must give that K's iteration (numpy lstsq of the re-formed Theta_k).
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")
+    _, s, K_ref, _, nominal, _ = consensus
+    Q, R, K0 = L._validate(nominal, s["Q"], s["R"], s["K0"], "alg1")
+    fac = L._Factored(nominal, R, "alg1")
+    fac.rank_check(K0, Q)
+    K = K0.clone()
+    for K_in in (K0.numpy(), 0.5 * (K0.numpy() + K_ref), K_ref):
+        K.copy_(torch.tensor(K_in))
+        _, K_next, _, _ = fac.step(K, Q)
+        ref = _numpy_iteration(nominal, Q, R, K_in)
+        assert np.linalg.norm(K_next.numpy() - ref) <= 1e-9 * np.linalg.norm(ref)
+
+
+def test_start_at_the_optimum(consensus):
+    # From K0 = K*, the first change is already below 1e-7 (but not below tol = 1e-15): the contraction stop
+    # needs a second change, and the result is python-control's gain.
+    _, s, K_ref, _, nominal, _ = consensus
+    res = learn(nominal, s["Q"], s["R"], torch.tensor(K_ref), algorithm="alg1", tol=1e-15)
+    assert res.converged and res.iterations >= 3 and rel(res.K, K_ref) < CONSENSUS_RTOL
+
+
 CASES = [(2, 1, 0), (3, 1, 8), (4, 2, 1), (6, 3, 2), (8, 8, 3), (10, 2, 4), (12, 6, 5), (16, 4, 6), (16, 16, 7)]
 
 
