@@ -162,7 +162,8 @@ class _Factored:
         if mode == "r":
             # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
             hh, tau = torch.geqrf(D)
-            RD = hh[..., :d, :].triu()                                            # (*b, d, d)
+            # (a select with a cached mask: triu on geqrf's column-major output is about three times slower)
+            RD = torch.where(_upper_mask(d, hh.device), hh[..., :d, :], 0.0)       # (*b, d, d)
             self.householder = (hh, tau)
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
@@ -182,7 +183,8 @@ class _Factored:
         RDu = RD[..., :, f + p:].reshape(*batch, d, n, m)
         self.R = R
         # Coefficient of K_{k+1}[c, d'] from int u'RK x: -2 (R U_i')[c, d'].
-        self.C_U = (-2 * torch.einsum("...ce,...ide->...cdi", R.expand(*batch, m, m), RDu)).reshape(*batch, m, n * d)
+        # (one product with a permuted copy of the small R_D block; einsum would permute the larger result)
+        self.C_U = -2 * (R.expand(*batch, m, m) @ RDu.permute(*range(len(batch)), -1, -2, -3).reshape(*batch, m, n * d))
         self.RF = RD[..., :f, :f]
         # Rank of the fixed block: decided lazily (_fixed_rank), or by rank_check's condition estimate of the
         # iteration matrix, which bounds the fixed block's (its columns are a subset).
@@ -228,18 +230,25 @@ class _Factored:
 
     def matrices(self, K: torch.Tensor, Q: torch.Tensor):
         """K-columns ``(*b, d, nm)`` and right-hand side ``(*b, d)`` of the iteration at ``K_k = K``."""
-        n, m, d = self.n, self.m, self.d
+        entry = self._entry(K, Q)
+        return entry[2], entry[3]
+
+    def _entry(self, K: torch.Tensor, Q: torch.Tensor):
+        """``(key, (K, Q), A, r, store)`` for the iteration at ``K_k = K``; ``store`` (a dict) keeps the
+        factorisation of the K-problem at this ``K`` (outside autograd), so that the rank check, the first
+        iteration, the last iteration and the error estimate factor each matrix once."""
         # The last iteration, the residual and the error estimate all use the matrices at the same K: the
         # last pair is kept (outside autograd only; keyed by the storage, layout and version of K and Q, which the
         # cache keeps alive, so a detached view of the same K hits).
         key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
         cache = self.__dict__.get("_last")
         if cache is not None and cache[0] == key:
-            return cache[2], cache[3]
+            return cache
         A, r = self._matrices(K, Q)
+        entry = (key, (K, Q), A, r, {})
         if not (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
-            self._last = (key, (K, Q), A, r)
-        return A, r
+            self._last = entry
+        return entry
 
     def _matrices(self, K: torch.Tensor, Q: torch.Tensor):
         n, m, d = self.n, self.m, self.d
@@ -260,7 +269,8 @@ class _Factored:
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
-        A, r = self.matrices(K, Q)
+        entry = self._entry(K, Q)
+        A, r = entry[2], entry[3]
         r = r.unsqueeze(-1)
         A_top, r_top = A[..., :f, :], r[..., :f, :]
         A_bot, r_bot = A[..., f:, :], r[..., f:, :]
@@ -268,8 +278,8 @@ class _Factored:
             U0t = self.U0.transpose(-1, -2)
             A_bot, r_bot = torch.cat([U0t @ A_top, A_bot], -2), torch.cat([U0t @ r_top, r_bot], -2)
         # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
-        # well-conditioned batch outside autograd (_lstsq).
-        k = self._lstsq(A_bot, r_bot)                                             # (*b, nm, 1)
+        # well-conditioned batch outside autograd; the factorisation is kept with the matrices (_solve_bot).
+        k = self._solve_bot(A_bot, r_bot, entry[4] if self.full_rank_F else None)   # (*b, nm, 1)
         rest = r_top - A_top @ k
         if self.full_rank_F:
             theta = torch.linalg.solve_triangular(self.RF, rest, upper=True)
@@ -306,6 +316,40 @@ class _Factored:
                     return x + dx
         return torch.linalg.lstsq(A, r, driver="gels").solution
 
+    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict]) -> torch.Tensor:
+        """Least-squares solution ``(*b, nm, k)`` of the K-problem ``A x = r``, ``A : (*b, rows, nm)``.
+
+        Outside autograd the factorisation of ``A`` is kept in ``store`` (the cache entry of the matrices at
+        this ``K``) and reused for a second right-hand side (the error estimate) or by the first iteration
+        after the rank check. Householder QR (``geqrf``, ``ormqr``, a triangular solve: LAPACK's ``gels``
+        in three calls) unless the batch qualifies for the normal equations (see :meth:`_lstsq`), which are
+        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``."""
+        if store is None or (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
+            return self._lstsq(A, r)
+        nm = A.shape[-1]
+        if "qr" not in store and self.normal_ok and A.shape[:-2].numel() >= NORMAL_MIN_BATCH:
+            if "chol" not in store:
+                At = A.transpose(-1, -2)
+                Lc, info = torch.linalg.cholesky_ex(At @ A)
+                store["chol"] = None if bool(info.any()) else Lc
+            Lc = store["chol"]
+            if Lc is not None:
+                # Matrix-vector products as row-vector products (much faster batched on CPU): A'v = (v'A)'.
+                At = A.transpose(-1, -2)
+                rt = r.transpose(-1, -2)
+                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                for _ in range(2):
+                    dx = torch.cholesky_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
+                    x = x + dx
+                if bool((torch.linalg.vector_norm(dx, dim=(-2, -1))
+                         <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
+                    return x
+        if "qr" not in store:
+            store["qr"] = torch.geqrf(A)
+        hh, tau = store["qr"]
+        c = torch.ormqr(hh, tau, r, left=True, transpose=True)[..., :nm, :]
+        return torch.linalg.solve_triangular(hh[..., :nm, :], c, upper=True)
+
     def data_rank(self) -> int:
         """Rank of the paper's data condition matrix ``[Ixx Ixu]`` (minimum over the batch)."""
         s_data = torch.linalg.svdvals(self.RD[..., :, self.f:].detach())
@@ -326,14 +370,18 @@ class _Factored:
         """Rank, column count and condition number of the iteration matrix at ``K0`` (``P``, ``K`` columns,
         camouflage columns projected out)."""
         p, f = self.p, self.f
-        A, _ = self.matrices(K0.detach(), Q.detach())
-        A = A.detach()
+        entry = self._entry(K0.detach(), Q.detach())
+        A = entry[2].detach()
         RD = self.RD.detach()
         if not self.use_psi:
             # G = [R_D[:, :p], A] has zeros below row p in its first p columns (R_D is upper triangular), so its
             # triangular factor is [[R_D[:p, :p], A[:p]], [0, qr(A[p:])]]: only the (d - p) x nm block is
-            # factored (d - p = p + nm >= nm rows).
-            R2 = torch.linalg.qr(A[..., p:, :], mode="r")[1]
+            # factored (d - p = p + nm >= nm rows). A[p:] is the first iteration's K-problem (f = p): its
+            # Householder factor is kept for it (used only when the fixed block is regular).
+            hh2, tau2 = torch.geqrf(A[..., p:, :])
+            if not A.requires_grad:
+                entry[4]["qr"] = (hh2, tau2)
+            R2 = torch.where(_upper_mask(A.shape[-1], hh2.device), hh2[..., :A.shape[-1], :], 0.0)
             top = torch.cat([RD[..., :p, :p], A[..., :p, :]], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
@@ -372,15 +420,14 @@ class _Factored:
         drawn with its exact distribution (independent normal, variance ``eta^2 sum_j D_ij^2 w_j^2``) and
         ``Q_D' e`` is applied with the Householder reflectors of the one QR (no ``Q_D`` is formed)."""
         n, p, f = self.n, self.p, self.f
-        a, b = sym_pairs(n, K.device)
+        iab, half = _sym_gather(n, K.device, K.dtype)
         RK = self.R @ K_prev
         X = Q + K_prev.transpose(-1, -2) @ RK - 2 * RK.transpose(-1, -2) @ K
-        w_xx = (X + X.transpose(-1, -2))[..., a, b] * torch.where(a == b, 0.5, 1.0).to(X.dtype)
+        w_xx = (X + X.transpose(-1, -2)).flatten(-2)[..., iab] * half
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
-        fixed = [P[..., a, b]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
+        fixed = [P.flatten(-2)[..., iab]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
         w = torch.cat(fixed + [w_xx, w_u], -1)                                    # (*b, d)
-        D = self.D
-        sd = torch.sqrt(((w * w).unsqueeze(-2) @ (D * D).transpose(-1, -2)).squeeze(-2))   # (*b, L)
+        sd = torch.linalg.vector_norm(self.D * w.unsqueeze(-2), dim=-1)           # (*b, L)
         noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
         e = eta.unsqueeze(-1) * sd * noise
         hh, tau = self.householder
@@ -388,28 +435,56 @@ class _Factored:
         hh = hh.detach().expand(*shape, *hh.shape[-2:])
         tau = tau.detach().expand(*shape, tau.shape[-1])
         g = torch.ormqr(hh, tau, e.unsqueeze(-1), left=True, transpose=True)[..., :self.d, :]   # Q_D' e
-        A, _ = self.matrices(K_prev, Q)
-        dk = self._lstsq(A[..., f:, :], g[..., f:, :]).squeeze(-1)
+        entry = self._entry(K_prev, Q)
+        dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
-def _cond_estimate(Rt: torch.Tensor, iters: int = 12) -> torch.Tensor:
+_MASKS: dict = {}
+_GATHER: dict = {}
+
+
+def _sym_gather(n: int, device, dtype):
+    """Flat indices ``a n + b`` of the symmetric pairs and the weights ``1/2`` (diagonal) or ``1`` (cached)."""
+    key = (n, str(device), dtype)
+    if key not in _GATHER:
+        a, b = sym_pairs(n, device)
+        _GATHER[key] = (a * n + b, torch.where(a == b, 0.5, 1.0).to(dtype))
+    return _GATHER[key]
+
+
+def _upper_mask(d: int, device) -> torch.Tensor:
+    """``(d, d)`` bool mask of the upper triangle (cached per size and device)."""
+    key = (d, str(device))
+    if key not in _MASKS:
+        _MASKS[key] = torch.ones(d, d, dtype=torch.bool, device=device).triu()
+    return _MASKS[key]
+
+
+def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
-    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two;
-    ``inf`` for a zero on the diagonal."""
+    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the
+    default 8 steps within 3e-4 of the exact value on the iteration matrices of the benchmark and the consensus
+    network, 1e-6 with 12); ``inf`` for a zero on the diagonal."""
     q = Rt.shape[-1]
     g = torch.Generator(device=Rt.device).manual_seed(2024)
     x = torch.randn(*Rt.shape[:-2], q, 1, generator=g, dtype=Rt.dtype, device=Rt.device)
-    y = x.clone()
+    y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
+    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: the iterates are normalised only
+    # every third step (the directions are those of the step-by-step normalised iteration). An overflow
+    # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
+    scale = Rt.abs().amax((-2, -1), keepdim=True)
+    Rt = Rt / torch.where(scale > 0, scale, torch.ones_like(scale))
     Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt)
     Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
-    for _ in range(iters):
+    for i in range(iters):
         x = (x @ Rh) @ Rt
-        x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
         y = torch.linalg.solve_triangular(Rs, torch.linalg.solve_triangular(Rsh, y, upper=False), upper=True)
-        y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
+        if i % 3 == 2 or i == iters - 1:
+            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
+            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
     smax = torch.linalg.vector_norm(x @ Rh, dim=(-2, -1))
     smin = 1.0 / torch.linalg.vector_norm(torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
     cond = smax / smin
@@ -502,26 +577,22 @@ def model_stability(data: IntervalData, K0: torch.Tensor, *, safety: float = 10.
     return {"status": status, "abscissa": absc, "margin": margin, "radius": radius}
 
 
-def _check_pd(P: torch.Tensor, k: int, hint: str = "", q_definite: bool = True):
-    """Raise StabilityError for the batch elements whose ``P_k`` is not positive (semi-)definite."""
-    ev = torch.linalg.eigvalsh(0.5 * (P + P.transpose(-1, -2)).detach())
-    lo, hi = ev[..., 0], ev[..., -1].abs()
-    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
-    if bool(bad.any()):
-        worst = float(lo[bad].min()) if lo[bad].numel() else float(lo.min())
-        where = _where(bad)
-        if k == 0:
-            raise StabilityError(
-                f"K0 does not stabilise the plant{where}: the policy evaluation P_0 from the data is not positive "
-                f"definite (smallest eigenvalue {worst:.3e}), and the model fitted to the same data does not "
-                f"prove A - B K0 Hurwitz. Policy iteration needs A - B K0 Hurwitz: supply a "
-                f"stabilising K0 (an existing stabiliser of the plant, or one designed from data, see "
-                f"arrl_torch.stabilize), or start from value iteration (arrl_torch.learn_value_iteration)" + hint)
+def _raise_pd(bad: torch.Tensor, lo: torch.Tensor, k: int, hint: str = ""):
+    """Raise StabilityError for the batch elements ``bad`` whose ``P_k`` is not positive (semi-)definite
+    (``lo`` : (*batch,) the smallest eigenvalues, NaN for a non-finite ``P_k``)."""
+    worst = float(lo[bad].min()) if lo[bad].numel() else float(lo.min())
+    where = _where(bad)
+    if k == 0:
         raise StabilityError(
-            f"iteration {k}: P_{k} from the data is not positive definite{where} (smallest eigenvalue "
-            f"{worst:.3e}); K_{k} does not stabilise the plant. The data are too noisy or too weakly exciting for "
-            f"policy iteration: use longer intervals, more data or a noise-robust estimator" + hint)
-    return ~bad
+            f"K0 does not stabilise the plant{where}: the policy evaluation P_0 from the data is not positive "
+            f"definite (smallest eigenvalue {worst:.3e}), and the model fitted to the same data does not "
+            f"prove A - B K0 Hurwitz. Policy iteration needs A - B K0 Hurwitz: supply a "
+            f"stabilising K0 (an existing stabiliser of the plant, or one designed from data, see "
+            f"arrl_torch.stabilize), or start from value iteration (arrl_torch.learn_value_iteration)" + hint)
+    raise StabilityError(
+        f"iteration {k}: P_{k} from the data is not positive definite{where} (smallest eigenvalue "
+        f"{worst:.3e}); K_{k} does not stabilise the plant. The data are too noisy or too weakly exciting for "
+        f"policy iteration: use longer intervals, more data or a noise-robust estimator" + hint)
 
 
 def _perturbed_error(data: IntervalData, R, Q, K, algorithm, eta, batch, rank_rtol, steps: int = 2):
@@ -569,7 +640,9 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     algorithm : ``"alg1"``, ``"alg2"`` or ``"reduced"`` (see module docstring)
     tol : float, stop when ``delta_k = max ||P_k - P_{k-1}||_F / ||P_k||_F < tol`` (over the batch), or when
         ``delta_k < 1e-7`` has stopped decreasing (``delta_k > delta_{k-1} / 2``): the rounding floor of an
-        ill-conditioned problem, below which iterating does not improve ``K``
+        ill-conditioned problem, below which iterating does not improve ``K``; or when ``delta_k < 1e-7`` and
+        the observed contraction ``theta = delta_k / delta_{k-1}`` bounds the remaining change,
+        ``theta / (1 - theta) delta_k < tol``
     max_iter : int >= 1, maximum number of iterations
     grad_steps : int
         With autograd on, the iterations run without grad to convergence and the last ``grad_steps``
@@ -709,46 +782,69 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             ". Note: these data carry a camouflage record, which algorithm='alg1' ignores; "
             "use algorithm='reduced' or 'alg2'")
     Ks, Ps = [K0.detach()], []
-    pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
     el_conv = torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
         for it in range(1, max_iter + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
-            ev = torch.linalg.eigvalsh(0.5 * (P + P.transpose(-1, -2)).detach())
-            lo, hi = ev[..., 0], ev[..., -1].abs()
-            bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
-            if it == 1 and bool(bad.any()):
-                # P_0 alone is not proof: ask the model fitted to the same data.
-                if stab is None:
-                    stab = model_stability(data, K0)
-                proven = bad & (stab["status"] > 0)
-                if check_stability and bool(proven.any()) and bool((lo[proven] < -1e-6 * hi[proven]).any()):
-                    raise ConditioningError(
-                        f"{what}: P_0 from the data is indefinite{_where(proven)} although the model fitted to "
-                        f"the same data shows A - B K0 Hurwitz: the interval data are inconsistent (noise or "
-                        f"integration error) relative to their conditioning. Use exact integrals (more "
-                        f"substeps), more intervals or a noise-robust estimator")
-                bad = bad & ~proven
-            if check_stability and bool(bad.any()):
-                _check_pd(P, it - 1, hint, q_definite)
-            pd_ok = pd_ok & ~bad
             Ks.append(K.detach())
             Ps.append(P.detach())
             if P_prev is not None:
+                # (a NaN entry makes d_el and delta NaN: every comparison below is then false, as for inf)
                 d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
-                d_el = torch.where(torch.isfinite(d_el), d_el, torch.full_like(d_el, float("inf")))
                 delta = float(d_el.max())
                 el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
                 # Converged, or stalled at the data's precision floor (Newton's quadratic decrease has
-                # stopped: the iterates only wander by the rounding error amplified by cond(Theta)).
-                if delta < tol or (delta < STALL_TOL and delta > STALL_RATIO * delta_prev):
+                # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
+                # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
+                # the distance to the limit is at most theta / (1 - theta) delta (docs/theory.md, section 5).
+                theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
+                if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
+                                                          or (theta < 1 and theta / (1 - theta) * delta < tol))):
                     converged = True
                     el_conv = torch.ones_like(el_conv)
                     break
                 delta_prev = delta
             P_prev = P
+    # Positive definiteness of every P_k, decided after the loop by one batched eigenvalue call: the findings and
+    # messages are those of a check after each iteration (the first offending k is reported), the iterations
+    # after it only cost time. A non-finite P_k counts as not positive definite.
+    P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
+    fin = torch.isfinite(P_hist).flatten(-2).all(-1)
+    all_fin = bool(fin.all())
+    eye_n = torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)
+    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(fin[..., None, None], P_hist, eye_n))
+    lo, hi = ev[..., 0], ev[..., -1].abs()
+    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
+    if not all_fin:
+        bad = bad | ~fin
+        lo = torch.where(fin, lo, torch.full_like(lo, float("nan")))
+    if bool(bad.any()):
+        bad = list(bad.unbind(-1))
+        lo0, hi0 = lo[..., 0], hi[..., 0]
+        if bool(bad[0].any()):
+            # P_0 alone is not proof: ask the model fitted to the same data.
+            if stab is None:
+                stab = model_stability(data, K0)
+            proven = bad[0] & (stab["status"] > 0)
+            if check_stability and bool(proven.any()) and bool((lo0[proven] < -1e-6 * hi0[proven]).any()):
+                raise ConditioningError(
+                    f"{what}: P_0 from the data is indefinite{_where(proven)} although the model fitted to "
+                    f"the same data shows A - B K0 Hurwitz: the interval data are inconsistent (noise or "
+                    f"integration error) relative to their conditioning. Use exact integrals (more "
+                    f"substeps), more intervals or a noise-robust estimator")
+            raw0 = bad[0]
+            bad[0] = bad[0] & ~proven
+        else:
+            raw0 = bad[0]
+        if check_stability:
+            for k, b in enumerate(bad):
+                if bool(b.any()):
+                    _raise_pd(raw0 if k == 0 else b, lo[..., k], k, hint)
+        pd_ok = ~torch.stack(bad, -1).any(-1)
+    else:
+        pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
     if needs_grad:
         K = K.detach()
         for j in range(max(grad_steps, 1)):
@@ -786,7 +882,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                       f"the iteration did not converge or K is not finite there (LearnResult.ok)",
                       AccuracyWarning, stacklevel=2)
     converged = converged and bool((pd_ok & finite).all())
-    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=torch.stack(Ps, -3),
+    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
                        iterations=it, converged=converged, residual=rel, rank=rank,
                        required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est, ok=ok,
                        element_converged=el_conv, stability=stab)
