@@ -6,7 +6,7 @@ import math
 import numpy as np
 import torch
 
-from _plots import DIMENSIONLESS, Figures, integer_axis, positive
+from _plots import DIMENSIONLESS, Figures, integer_axis, positive, thin_stride, thinned
 
 DESIGNS = ("none", "paper", "constant", "random_fourier", "optimized_id", "optimized_game")
 STYLE = {"paper": ("C0", "-", "o"), "constant": ("C1", "--", "s"), "random_fourier": ("C2", "-.", "^"),
@@ -50,12 +50,13 @@ def _objectives(figs, hist, game):
 
 def _traces(figs, P, cams):
     tg = P.t_grid(P.substeps_eval)
-    t = tg.numpy()
+    stride = thin_stride(tg.shape[0])               # the grid's 16,000 samples (Kundur) drawn as about 2,000
+    t = thinned(tg.numpy(), stride)
     fig, ax = figs.new(1, 3, figsize=(16, 4.2))
     ax[0].axhline(1.0, color="k", lw=2.5, alpha=0.25, zorder=0, label=rf"ISS bound $\gamma$ = {P.gamma:.4g}")
     for k, name in enumerate(DESIGNS[1:]):
         c, ls, mk = STYLE[name]
-        y = torch.linalg.matrix_norm(_values(cams[name], tg, P), ord=2).numpy() / P.gamma
+        y = thinned(torch.linalg.matrix_norm(_values(cams[name], tg, P), ord=2).numpy(), stride) / P.gamma
         every = (k * len(t) // (6 * len(STYLE)), max(1, len(t) // 6))      # staggered markers: no design hides
         ax[0].plot(t, y, color=c, ls=ls, marker=mk, markevery=every, ms=5, label=name)
     ax[0].set(xlabel="t (s)", ylabel=r"$\|F(t)\|_2 \,/\, \gamma$ " + DIMENSIONLESS,
@@ -64,6 +65,7 @@ def _traces(figs, P, cams):
     for k, name in enumerate(("optimized_id", "optimized_game")):
         F = _values(cams[name], tg, P).numpy()
         amp = np.abs(F).max(0).ravel()
+        F = thinned(F, stride)
         top = [int(i) for i in np.argsort(-amp)[:9] if amp[i] > 0]
         for q, idx in enumerate(top):          # staggered markers: entries with equal traces stay visible
             i, j = divmod(idx, P.n)

@@ -12,6 +12,7 @@ import pathlib
 import numpy as np
 
 from _common import atomic_path, pyplot, write_text
+from _plots import PNG_OPTIONS
 
 __all__ = ["fig_power_flow", "fig_modes", "fig_mode_shapes", "fig_convergence", "fig_attack", "fig_residual",
            "fig_sweep", "fig_design", "g", "md_table", "write_report"]
@@ -35,10 +36,10 @@ def _save(fig, out, name):
     plt = pyplot()
     fig.tight_layout()
     if hasattr(out, "savefig"):                   # a RunFolder: atomic, and listed in its COMPLETE marker
-        out.savefig(fig, name, dpi=130)
+        out.savefig(fig, name, dpi=130, **PNG_OPTIONS)
     else:
         with atomic_path(pathlib.Path(out) / name) as tmp:
-            fig.savefig(tmp, format="png", dpi=130)
+            fig.savefig(tmp, format="png", dpi=130, **PNG_OPTIONS)
     plt.close(fig)
     return name
 

@@ -18,12 +18,18 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from _common import atomic_path, pyplot
 
-__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "mark_events", "integer_axis",
-           "positive", "convergence", "detector_panels"]
+__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned",
+           "mark_events", "integer_axis", "positive", "convergence", "detector_panels"]
 
 DESIGN_COLORS = {"nominal": "C0", "arrl": "C3"}
 DESIGN_LABELS = {"nominal": "nominal", "arrl": "ARRL"}
 DIMENSIONLESS = "(dimensionless)"
+# Samples drawn per line at most: a panel is a few hundred to a thousand pixels wide, so a smooth trace of more
+# samples looks the same with every k-th of them (and drawing 16,000-sample lines costs seconds per figure).
+MAX_POINTS = 2000
+# savefig options of every PNG: zlib level 1 instead of 6 writes the same pixels about 30 % faster (files about
+# 20 % larger; PNG is lossless at every level).
+PNG_OPTIONS = {"pil_kwargs": {"compress_level": 1}}
 
 
 def style():
@@ -50,10 +56,27 @@ class Figures:
     def save(self, fig, name: str, caption: str) -> str:
         fig.tight_layout()
         with atomic_path(self.out / name) as tmp:
-            fig.savefig(tmp)
+            fig.savefig(tmp, format="png", **PNG_OPTIONS)
         self.plt.close(fig)
         self.captions[name] = caption
         return name
+
+
+def thin_stride(n_samples: int, max_points: int = MAX_POINTS) -> int:
+    """The stride ``k`` (``>= 1``) that leaves at most about ``max_points`` of ``n_samples`` samples:
+    ``x[::k]`` plus the last sample. For smooth traces only (a stride skips narrow peaks)."""
+    return max(1, -(-int(n_samples) // int(max_points)))
+
+
+def thinned(y, stride: int):
+    """``y[::stride]`` along the first axis, with the last sample kept (the line ends where it ended)."""
+    y = np.asarray(y)
+    if stride <= 1:
+        return y
+    idx = np.arange(0, y.shape[0], stride)
+    if idx[-1] != y.shape[0] - 1:
+        idx = np.append(idx, y.shape[0] - 1)
+    return y[idx]
 
 
 def mark_events(ax, events) -> None:

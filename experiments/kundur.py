@@ -86,14 +86,16 @@ def config_for(args) -> dict:
                 T_arrl=T_ARRL, T_attack=T_ATTACK, T_end=T_END, Q_weights=Q_WEIGHTS, R_scale=R_SCALE, K_stab=K_STAB,
                 probe=dict(kind="SumOfSines.random", n_sines=PROBE["n_sines"], band_rad_s=list(PROBE["band"]),
                            amplitude=PROBE_AMPLITUDE),
-                substeps_linear=10 if quick else 20, substeps_nonlinear=5 if quick else 20, feedback_substeps=2,
+                # --quick: 4 RK4 substeps on the nonlinear grid keep the antithetic pair's second-order error
+                # (fitted exponent 1.85 at 4, 1.94 at 5, 1.56 at 3: the RK4 error shows below 4).
+                substeps_linear=10 if quick else 20, substeps_nonlinear=4 if quick else 20, feedback_substeps=2,
                 nonlinear_amplitudes=list(NONLINEAR_AMPLITUDES_QUICK if quick else NONLINEAR_AMPLITUDES_FULL),
                 camouflage=dict(f="-0.3 (sin t + cos t + 0.02)", M=f"{CAMOUFLAGE_C} * K0", c=CAMOUFLAGE_C),
                 attack=dict(kind="sines", amplitude=args.attack_amplitude, n_sines=5, band_rad_s=[0.5, 5.0],
                             seed=args.seed + 1),
                 noise_level=args.noise_level, false_alarm=args.false_alarm,
                 n_calibration_runs=20 if quick else 400, n_test_runs=20 if quick else 400,
-                T_performance=10.0 if quick else 20.0,
+                T_performance=6.0 if quick else 20.0,
                 nonlinear_attack=not quick, integration_sweep=[] if quick else [1, 2, 3, 5, 10, 20, 40])
 
 

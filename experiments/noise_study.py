@@ -59,7 +59,9 @@ POINT = ("algorithm", "sigma_rel", "exploration_s", "interval_s", "estimator")  
 
 SENSOR_DT = 1e-3
 FULL = dict(sigmas=(0.0, 1e-5, 1e-4, 1e-3, 1e-2), intervals=(0.01, 0.05, 0.1), explorations=(2.0, 5.0, 10.0))
-QUICK = dict(sigmas=(0.0, 1e-3), intervals=(0.01,), explorations=(10.0,))
+# --quick: one 5 s exploration (the robust median at sigma_rel 1e-3 was 5.0e-3 there, 2.3e-3 at 10 s: the target
+# 1e-2 holds either way; measured with 10 draws)
+QUICK = dict(sigmas=(0.0, 1e-3), intervals=(0.01,), explorations=(5.0,))
 QUICK_DRAWS = 10           # --quick: draws a point (a smoke run; the study's own minimum is 50)
 ALGORITHMS = {"alg1": "Algorithm 1", "reduced": "ARRL (reduced)"}
 TARGET = dict(sigma_rel=1e-3, max_exploration_s=10.0, median_rel_error=1e-2)

@@ -54,6 +54,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import pyplot  # noqa: E402
+from _plots import PNG_OPTIONS  # noqa: E402
 
 from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSystem, ShapeError, SumOfSines,  # noqa: E402
                         interval_data, learn, learn_certainty_equivalent, lqr, paper_gamma, simulate)
@@ -509,7 +510,7 @@ def main(argv=None):
         rows = res.rows
         for name, fig in (("error_vs_size.png", plot_error_vs_size(rows, None)),
                           ("error_vs_cond.png", plot_error_vs_cond(rows)), ("time_vs_n.png", plot_time_vs_n(rows))):
-            run.savefig(fig, name, dpi=120)
+            run.savefig(fig, name, dpi=120, **PNG_OPTIONS)
             pyplot().close(fig)
         results["timings"]["total_s"] = time.perf_counter() - t0
         run.write_json("results.json", results)
