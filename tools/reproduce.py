@@ -48,6 +48,13 @@ def study_argv(name: str, script: str, extra, out: pathlib.Path, threads: int, q
     return [*extra, "--out", str(out / name), "--threads", str(threads), *(["--quick"] if quick else [])]
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its finished children."""
+    import resource
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _exit_status(code) -> int:
     """``SystemExit.code`` as an exit status (``None`` is 0, a message is 1, as the interpreter does)."""
     if code is None:
@@ -163,11 +170,10 @@ def main(argv=None, studies=STUDIES, experiments: pathlib.Path = EXPERIMENTS) ->
         print(f"== {name}", flush=True)
         path = experiments / script
         sargv = study_argv(name, script, extra, args.out, args.threads, args.quick)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         rc = run_in_subprocess(path, sargv) if args.processes else run_in_process(path, sargv, baseline)
-        if not args.processes:
-            print(f"[{name}: {time.perf_counter() - t0:.1f} s wall, {time.process_time() - c0:.1f} s CPU]",
-                  file=sys.stderr, flush=True)
+        print(f"[{name}: {time.perf_counter() - t0:.1f} s wall, {_cpu_seconds() - c0:.1f} s CPU (user + sys)]",
+              file=sys.stderr, flush=True)
         names.append(name)
         status.append(rc)
     print(f"results written to {args.out} (each folder: results.json, report.md, figures)")
