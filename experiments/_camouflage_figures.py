@@ -6,7 +6,7 @@ import math
 import numpy as np
 import torch
 
-from _plots import DIMENSIONLESS, Figures, integer_axis, positive, thin_stride, thinned
+from _plots import DIMENSIONLESS, Figures, integer_axis, positive, thin_stride, thinned_markers
 
 DESIGNS = ("none", "paper", "constant", "random_fourier", "optimized_id", "optimized_game")
 STYLE = {"paper": ("C0", "-", "o"), "constant": ("C1", "--", "s"), "random_fourier": ("C2", "-.", "^"),
@@ -50,26 +50,27 @@ def _objectives(figs, hist, game):
 
 def _traces(figs, P, cams):
     tg = P.t_grid(P.substeps_eval)
-    stride = thin_stride(tg.shape[0])               # the grid's 16,000 samples (Kundur) drawn as about 2,000
-    t = thinned(tg.numpy(), stride)
+    t = tg.numpy()
+    stride = thin_stride(len(t))              # the grid's 16,000 samples (Kundur) drawn as about 2,000, same markers
     fig, ax = figs.new(1, 3, figsize=(16, 4.2))
     ax[0].axhline(1.0, color="k", lw=2.5, alpha=0.25, zorder=0, label=rf"ISS bound $\gamma$ = {P.gamma:.4g}")
     for k, name in enumerate(DESIGNS[1:]):
         c, ls, mk = STYLE[name]
-        y = thinned(torch.linalg.matrix_norm(_values(cams[name], tg, P), ord=2).numpy(), stride) / P.gamma
+        y = torch.linalg.matrix_norm(_values(cams[name], tg, P), ord=2).numpy() / P.gamma
         every = (k * len(t) // (6 * len(STYLE)), max(1, len(t) // 6))      # staggered markers: no design hides
-        ax[0].plot(t, y, color=c, ls=ls, marker=mk, markevery=every, ms=5, label=name)
+        idx, every = thinned_markers(y, stride, every)
+        ax[0].plot(t[idx], y[idx], color=c, ls=ls, marker=mk, markevery=every, ms=5, label=name)
     ax[0].set(xlabel="t (s)", ylabel=r"$\|F(t)\|_2 \,/\, \gamma$ " + DIMENSIONLESS,
               title=r"ISS bound during exploration: $\|F(t)\|_2 \leq \gamma$")
     ax[0].legend(loc="lower left", ncol=2)
     for k, name in enumerate(("optimized_id", "optimized_game")):
         F = _values(cams[name], tg, P).numpy()
         amp = np.abs(F).max(0).ravel()
-        F = thinned(F, stride)
         top = [int(i) for i in np.argsort(-amp)[:9] if amp[i] > 0]
         for q, idx in enumerate(top):          # staggered markers: entries with equal traces stay visible
             i, j = divmod(idx, P.n)
-            ax[1 + k].plot(t, F[:, i, j], lw=1, marker=MARKERS[q], ms=4, markevery=(q * len(t) // 60, len(t) // 6),
+            rows, every = thinned_markers(F[:, i, j], stride, (q * len(t) // 60, len(t) // 6))
+            ax[1 + k].plot(t[rows], F[rows, i, j], lw=1, marker=MARKERS[q], ms=4, markevery=every,
                            label=f"$F_{{{i + 1},{j + 1}}}$")
         ax[1 + k].set(xlabel="t (s)", ylabel=r"entries $F_{ij}(t)$ (units of the gain $K$)",
                       title=f"{name}: the {len(top)} largest entries of F(t)")

@@ -18,7 +18,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from _common import atomic_path, pyplot
 
-__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned",
+__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
            "mark_events", "integer_axis", "positive", "convergence", "detector_panels"]
 
 DESIGN_COLORS = {"nominal": "C0", "arrl": "C3"}
@@ -77,6 +77,20 @@ def thinned(y, stride: int):
     if idx[-1] != y.shape[0] - 1:
         idx = np.append(idx, y.shape[0] - 1)
     return y[idx]
+
+
+def thinned_markers(y, stride: int, markevery: tuple):
+    """Sample indices for a thinned line ``y : (T,)`` whose markers sit where ``markevery = (start, step)`` puts them
+    on the full line: every ``stride``-th sample, the marker samples, the last one and those of the smallest and
+    the largest value (so the axes autoscale as for the full line). Returns ``(indices, positions of the markers
+    among them)``, for ``ax.plot(t[indices], y[indices], markevery=positions)``."""
+    y = np.asarray(y)
+    n = y.shape[0]
+    start, step = markevery
+    marks = np.arange(start, n, step)
+    keep = [n - 1, int(np.nanargmin(y)), int(np.nanargmax(y))] if np.isfinite(y).any() else [n - 1]
+    idx = np.union1d(np.union1d(np.arange(0, n, max(1, stride)), marks), keep)
+    return idx, np.searchsorted(idx, marks).tolist()
 
 
 def mark_events(ax, events) -> None:
