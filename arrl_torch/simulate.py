@@ -40,6 +40,7 @@ from ._checks import (ShapeError, _batch_indices, as_matrix, as_tensor, check_co
                       check_plant, check_scalar)
 from .linalg import sym_pairs
 from .signals import check_iss
+from .signals.grid import on_grid as _on_grid
 from .errors import NonFiniteError, ParameterError
 
 __all__ = ["Trajectory", "StageRecord", "simulate", "odeint_rk4", "rk4_step", "stage_times"]
@@ -530,30 +531,6 @@ _BLOCK_BYTES = 48 * 2 ** 20
 def _is_linear(system) -> bool:
     from .systems.linear import LinearSystem
     return isinstance(system, LinearSystem) and type(system).f is LinearSystem.f
-
-
-def _on_grid(sig, t: torch.Tensor, core: int) -> torch.Tensor:
-    """A probe (``core = 1``) or camouflage (``core = 2``) on the times ``t : (T,)``: ``(*b, T, *core)``.
-
-    Known families are evaluated in one vectorised call; any other callable is called once per time."""
-    from .signals.camouflage import NormalizedCamouflage, ScalarCamouflage, paper_f
-    from .signals.probes import SumOfSines
-    if type(sig) is SumOfSines:
-        # in chunks of times: the (*b, T, m, k) sine arguments of a large batch would not fit otherwise
-        per_time = max(1, math.prod(torch.broadcast_shapes(sig.amplitude.shape, sig.freq.shape, sig.phase.shape)))
-        chunk = max(1, 2 ** 21 // per_time)
-
-        def part(tc):
-            arg = sig.freq.unsqueeze(-3) * tc[:, None, None] + sig.phase.unsqueeze(-3)
-            return (sig.amplitude.unsqueeze(-3) * torch.sin(arg)).sum(-1)
-        return torch.cat([part(t[i:i + chunk]) for i in range(0, t.shape[0], chunk)], -2)
-    if isinstance(sig, NormalizedCamouflage) and type(sig).__call__ is NormalizedCamouflage.__call__:
-        v = sig.grid_values(t)                                       # a constant family gives one time
-        return v.expand(*v.shape[:-3], t.shape[0], *v.shape[-2:])
-    if type(sig) is ScalarCamouflage and sig.f is paper_f:
-        return paper_f(t)[:, None, None] * sig.M.unsqueeze(-3)
-    vals = torch.broadcast_tensors(*[sig(ti) for ti in t])
-    return torch.stack(vals, -1 - core)
 
 
 class _SinesOnGrid:

@@ -12,8 +12,8 @@ import scipy.integrate as si
 import scipy.optimize as so
 import torch
 
-from arrl_torch import (FunctionCamouflage, LinearSystem, ParameterError, SumOfSines, interval_data, paper_gamma,
-                        simulate)
+from arrl_torch import (FunctionCamouflage, LinearSystem, ParameterError, SumOfSines, camouflage_sup_norm,
+                        interval_data, paper_camouflage, paper_gamma, simulate)
 from arrl_torch.attacks import attack_gramians, covert_damage, train_stealthy_attack
 from arrl_torch.detect import ResidualEnergyDetector
 from arrl_torch.identify import AwareIdentifier, identify_ls
@@ -381,3 +381,25 @@ def test_kundur_design_problem_setup():
     np.testing.assert_allclose(P.probe.amplitude.numpy(), 1e-3 / math.sqrt(20), rtol=1e-15)
     assert float(P.probe.freq.min()) >= 2.0 and float(P.probe.freq.max()) <= 200.0
     assert kundur_design_problem(grid, n_samples=100, substeps=1, gamma=0.1, T_window=4.0).gamma == 0.1
+
+
+@pytest.mark.parametrize("family", ["constant", "fourier", "piecewise", "mlp"])
+def test_sup_norm_on_chunks_equals_per_time_svd(family, monkeypatch):
+    """camouflage_sup_norm evaluates a family on chunks of the grid in one call each; with chunks smaller
+    than the grid (so the running maximum crosses chunk boundaries) it equals numpy's SVD time by time."""
+    import arrl_torch.signals.grid as grid_mod
+    monkeypatch.setattr(grid_mod, "SUP_NORM_CHUNK", 7)
+    t_grid, _, fams = _families((3,), 1)
+    cam = fams[family]()
+    sup, t_at = camouflage_sup_norm(cam, t_grid)
+    np.testing.assert_allclose(sup.detach().numpy(), _spectral_sup(cam, t_grid), rtol=1e-13)
+    at = [np.linalg.norm(cam(t).detach().numpy()[b], ord=2) for b, t in enumerate(t_at)]
+    np.testing.assert_allclose(at, sup.detach().numpy(), rtol=1e-13)
+
+
+def test_sup_norm_of_the_paper_camouflage_on_a_long_grid():
+    """The paper's scalar camouflage on a 16 001-point grid: vectorised sup equals the per-time maximum."""
+    cam = paper_camouflage(6)
+    t = torch.linspace(0.0, 10.0, 16001, **DT)
+    ref = max(np.linalg.norm(cam(ti).numpy(), ord=2) for ti in t[::1])
+    np.testing.assert_allclose(float(camouflage_sup_norm(cam, t)[0]), ref, rtol=1e-13)

@@ -2,8 +2,9 @@
 from .attack import ATTACK_KINDS, AttackSignal, FourierAttack, attack_basis
 from .camouflage import (SCHATTEN_LOG2, SMOOTH_MAX_P, Camouflage, ConstantCamouflage, FourierCamouflage,
                          FunctionCamouflage, MLPCamouflage, NormalizedCamouflage, PiecewiseLinearCamouflage,
-                         ScalarCamouflage, _paper_f, camouflage_sup_norm, check_iss, mlp_init, paper_camouflage,
-                         paper_f, paper_gamma, schatten_norm, smooth_max)
+                         ScalarCamouflage, _paper_f, mlp_init, paper_camouflage, paper_f, paper_gamma, schatten_norm,
+                         smooth_max)
+from .grid import camouflage_sup_norm, check_iss, on_grid
 from .probes import SumOfSines
 
 __all__ = ["SumOfSines", "Camouflage", "ScalarCamouflage", "FunctionCamouflage", "paper_f", "paper_camouflage",

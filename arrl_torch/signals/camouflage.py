@@ -29,11 +29,11 @@ from typing import Callable, Optional
 
 import torch
 
-from .._checks import ISSBoundError, ShapeError, as_tensor, check_finite
+from .._checks import ShapeError, as_tensor, check_finite
 from ..errors import ParameterError
 
 __all__ = ["Camouflage", "ScalarCamouflage", "FunctionCamouflage", "paper_f", "paper_camouflage", "paper_gamma",
-           "camouflage_sup_norm", "check_iss", "schatten_norm", "smooth_max", "NormalizedCamouflage",
+           "schatten_norm", "smooth_max", "NormalizedCamouflage",
            "ConstantCamouflage", "FourierCamouflage", "PiecewiseLinearCamouflage", "MLPCamouflage", "mlp_init",
            "SCHATTEN_LOG2", "SMOOTH_MAX_P"]
 
@@ -94,31 +94,6 @@ def paper_camouflage(n: int, m: Optional[int] = None, *, dtype=torch.float64, de
 def paper_gamma() -> float:
     """``sup_t |0.3 (sin t + cos t + 0.02)| = 0.3 (sqrt 2 + 0.02)``: the paper's camouflage ISS constant."""
     return 0.3 * (math.sqrt(2.0) + 0.02)
-
-
-def camouflage_sup_norm(F: Callable, t_grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Largest spectral norm of ``F(t)`` over ``t_grid : (T,)``.
-
-    Returns ``(sup, argmax_t)``, each ``(*batch,)``. Differentiable in ``F``'s parameters.
-    """
-    norms = torch.stack([torch.linalg.matrix_norm(F(t), ord=2) for t in t_grid], -1)
-    val, idx = norms.max(-1)
-    return val, t_grid[idx]
-
-
-def check_iss(F: Callable, t_grid, gamma: float) -> float:
-    """Raise :class:`ISSBoundError` if ``||F(t)||_2 > gamma`` at a time of ``t_grid``; else return the sup."""
-    t_grid = as_tensor(t_grid, "t_grid")
-    if not gamma > 0:
-        raise ParameterError(f"gamma: expected a positive ISS bound, got {gamma}")
-    with torch.no_grad():
-        sup, t_at = camouflage_sup_norm(F, t_grid)
-    worst = int(sup.reshape(-1).argmax())
-    s, ta = float(sup.reshape(-1)[worst]), float(t_at.reshape(-1)[worst])
-    if s > gamma * (1 + 1e-12):
-        raise ISSBoundError(f"camouflage: ||F(t)||_2 = {s:.6g} at t = {ta:.4g} s exceeds the ISS bound "
-                            f"gamma = {gamma:.6g} (Assumption 4)")
-    return s
 
 
 # Schatten order q = 2^(SCHATTEN_LOG2 + 1) = 128: within 6^(1/128) - 1 = 1.4 % of ||G||_2 for n = 6.
