@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from arrl_torch.design import ConstantCamouflage, FourierCamouflage, MLPCamouflage, PiecewiseLinearCamouflage, mlp_init
-from arrl_torch.design.certified import (LEARNED_ATTACKERS, SecretCamouflage, certified_damage, constant_part,
-                                         learned_damage, sign_secret)
+from arrl_torch.design.certified import (LEARNED_ATTACKERS, SecretCamouflage, abscissa_cap, certified_damage,
+                                         constant_part, learned_damage, shrink_support, sign_secret, support_abscissa)
 from arrl_torch.design.stackelberg import play_stackelberg, secret_builder
 
 CERT_DESIGNS = ("none", "paper", "constant", "optimized_id", "optimized_game", "stackelberg")
@@ -43,38 +43,52 @@ def design_constant_part(P, name, cam):
 def run_certified(P, cams, ccfg, mask, log) -> dict:
     """``certified``, ``certified_details``, ``learned_damage`` and ``stackelberg`` entries of results.json."""
     tg = P.t_grid(P.substeps_eval)
-    secrets = {}
+    secrets, support = {}, {}
+    cap = abscissa_cap(P)
     for name in CERT_DESIGNS[:-1]:
-        secrets[name] = sign_secret(cams[name], design_constant_part(P, name, cams[name]), P.gamma, tg)
+        # the admissible support (14.4): the sign secret's constants shrunk until every alternative plant
+        # A + B (E_i - E_j) has abscissa <= cap (rho = 1: the design's own sign secret is admissible)
+        D = design_constant_part(P, name, cams[name])
+        free = float(support_abscissa(P, sign_secret(cams[name], D, P.gamma, tg).secrets))
+        secrets[name], rho, a = shrink_support(P, lambda r, c=cams[name], D=D: sign_secret(c, D, P.gamma, tg, shrink=r),
+                                               cap=cap)
+        support[name] = dict(cap=cap, shrink=rho, abscissa=a, abscissa_unconstrained=free)
     # The Stackelberg design: pairs +-C of random masked constants and a small shared harmonic part.
     g = torch.Generator().manual_seed(7)
     C = torch.randn(ccfg["n_secret_pairs"], P.m, P.n, generator=g, **DT64) * mask
     H = 0.1 * torch.randn(P.m, P.n, 4, generator=g, **DT64) * mask[..., None]
     log("stackelberg: the designer's secret against the certified best response")
     game = play_stackelberg(P, secret_builder(P, mask), [torch.cat([C, -C]), H], rounds=ccfg["game_rounds"],
-                            br_steps=ccfg["br_steps"], attack_dt=ccfg["attack_dt"], tol=GAP_TOL, log=log)
-    secrets["stackelberg"] = secret_builder(P, mask, exact=True, substeps=P.substeps_eval)(game.params)
+                            br_steps=ccfg["br_steps"], attack_dt=ccfg["attack_dt"], tol=GAP_TOL, cap=cap, log=log)
+    # the exact normalisation of the final design can move its abscissa: project it again
+    build_eval = secret_builder(P, mask, exact=True, substeps=P.substeps_eval)
+    secrets["stackelberg"], rho, a = shrink_support(P, lambda r: build_eval([game.params[0] * r, *game.params[1:]]),
+                                                    cap=cap)
+    support["stackelberg"] = dict(cap=cap, shrink=rho, abscissa=a, abscissa_unconstrained=None)
     certified, details, learned = {}, {}, {}
     attackers = {k: LEARNED_ATTACKERS[k] for k in ccfg["attackers"]}
     for name in CERT_DESIGNS:
         cert = certified_damage(P, secrets[name].secrets, steps=ccfg["cert_steps"], attack_dt=ccfg["attack_dt"])
         # An unresolved certificate is a finding (its reason in certified_details), not a number.
         certified[name] = cert.value if cert.resolved else None
-        details[name] = dict(cert.as_dict(), n_draws=secrets[name].N)
+        details[name] = dict(cert.as_dict(), n_draws=secrets[name].N, support=support[name])
         ld = learned_damage(P, secrets[name], attackers=attackers, substeps=P.substeps_eval,
                             attack_dt=ccfg["attack_dt"])
         learned[name] = {k: (v["damage"] if "damage" in v else None) for k, v in ld.items()}
         details[name]["learned"] = ld
-        log(f"  {name:15s} certified {cert.value:.4g}{'' if cert.resolved else ' UNRESOLVED'} (model-free; class best response {cert.best_response:.4g}, "
+        log(f"  {name:15s} support abscissa {support[name]['abscissa']:.3g} (shrink {support[name]['shrink']:.3g}, cap "
+            f"{cap:.3g})  certified {cert.value:.4g}{'' if cert.resolved else ' UNRESOLVED'} (model-free; class best response {cert.best_response:.4g}, "
             f"draw-independent attack {cert.lower:.4g})  learned "
             + ", ".join(f"{k} {v:.4g}" if v is not None else f"{k} failed" for k, v in learned[name].items()))
     stack = dict(gap_history=game.gap_history, damage_history=game.damage_history, settled=game.settled,
+                 stop_reason=game.stop_reason, stationarity_history=game.stationarity_history, cap=game.cap,
                  log=game.log, seconds=game.seconds)
     return dict(certified=certified, certified_details=details, learned_damage=learned, stackelberg=stack)
 
 
 def certified_checks(P, c: dict) -> tuple[dict, dict]:
-    """(required check: every learned attacker <= certified; finding: the game's final gap below 1 %)."""
+    """(required check: every learned attacker <= certified; finding: the game settled, its final gap below 1 %
+    and the designer stationary)."""
     det = c["certified_details"]
     worst = max(((d, a, v / c["certified"][d]) for d in CERT_DESIGNS for a, v in c["learned_damage"][d].items()
                  if v is not None and c["certified"][d] is not None and c["certified"][d] > 0), key=lambda z: z[2],
@@ -85,9 +99,12 @@ def certified_checks(P, c: dict) -> tuple[dict, dict]:
                    + (", ".join(d for d in CERT_DESIGNS if not det[d].get("resolved", True)) or "none") + ")")
     s = c["stackelberg"]
     gap, dmg = s["gap_history"][-1], s["damage_history"][-1]
-    game = dict(passed=bool(gap <= GAP_TOL * dmg), detail=f"final exploitability gap {gap:.4g} = "
-                f"{gap / max(dmg, 1e-300):.3%} of the best-response damage {dmg:.4g} after {len(s['gap_history'])} "
-                f"rounds (required < {GAP_TOL:.0%}); gap per round: " + ", ".join(f"{z:.3g}" for z in s["gap_history"]))
+    game = dict(passed=bool(s["settled"]), detail=f"settled (gap < {GAP_TOL:.0%} of the damage and the designer "
+                f"stationary, docs/theory.md, section 14): {'yes' if s['settled'] else 'no'} ({s['stop_reason']}); "
+                f"final exploitability gap {gap:.4g} = {gap / max(dmg, 1e-300):.3%} of the best-response damage "
+                f"{dmg:.4g} after {len(s['gap_history']) - 1} designer steps; gap per round: "
+                + ", ".join(f"{z:.3g}" for z in s["gap_history"]) + "; damage per round: "
+                + ", ".join(f"{z:.5g}" for z in s["damage_history"]))
     return learned, game
 
 

@@ -392,7 +392,7 @@ def main(argv=None):
     sysname = "consensus" if P.K_explore is None else "kundur"
     checks["learned_below_certified"], game_check = certified_checks(P, cert)
     found["learned_below_certified"] = checks["learned_below_certified"]["passed"]
-    found["stackelberg_gap_below_1pct"] = game_check["passed"]
+    found["stackelberg_settled"] = game_check["passed"]
     front = frontier(P, ccfg, coupling_mask(P), args.seed, log)
     total = time.perf_counter() - t_total
     hist = dict(constant=opt["constant"].history, optimized_id=opt["optimized_id"].history, game=game.log)

@@ -37,13 +37,14 @@ from typing import Optional
 import torch
 
 from ..attacks import attack_gramians, covert_damage
-from ..errors import ParameterError, ShapeError
+from ..errors import InfeasibleDesignError, ParameterError, ShapeError
 from ..linalg import lqr
-from ..signals import Camouflage, schatten_norm, smooth_max
+from ..signals import Camouflage, NormalizedCamouflage, schatten_norm, smooth_max
 from .problem import DesignProblem
 
 __all__ = ["SecretCamouflage", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
-           "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage"]
+           "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage", "SUPPORT_GROWTH",
+           "support_abscissa", "abscissa_cap", "shrink_support"]
 
 # A draw-independent attack counts as covert on a draw when its residual energy is within this margin of eps.
 FEASIBLE_RTOL = 1e-9
@@ -54,11 +55,16 @@ RESOLVE_RTOL = 1e-10
 # width in log(mu) of the golden-section search below the bracket's top.
 MF_BRACKET_TRIES = 40
 MF_LOG_RANGE = 60.0
+# The designer's support keeps every alternative plant A + B (E_i - E_j) within this factor of energy growth over
+# the attack window beyond the real plant (docs/theory.md, section 14, (14.4)).
+SUPPORT_GROWTH = 10.0
+# Bisection steps on the shrink factor of the constants (2^-30 resolution).
+SHRINK_ITERS = 30
 # Gradient ascent on the guess stops when a step gains less than this fraction of the value.
 ASCENT_RTOL = 1e-6
 
 
-class SecretCamouflage(Camouflage):
+class SecretCamouflage(NormalizedCamouflage):
     """``N`` equally likely couplings ``F_i(t) = s (C_i + H(t))`` sharing one time-varying part ``H``.
 
     One common scale ``s = gamma / N`` with ``N`` a smooth upper bound (or, ``exact=True``, the maximum) of
@@ -75,7 +81,8 @@ class SecretCamouflage(Camouflage):
     Attributes
     ----------
     secrets : (N, m, n), the scaled constants ``s C_i`` (what the defender keeps secret); scale : 0-dim tensor.
-    ``__call__(t)`` returns ``(N, m, n)``: the exploration runs every draw as one batch.
+    ``__call__(t)`` returns ``(N, m, n)`` and ``grid_values(t_grid)`` ``(N, T, m, n)``: the exploration runs every
+    draw as one batch (a :class:`~arrl_torch.signals.NormalizedCamouflage`, so it is evaluated on whole grids).
     """
 
     def __init__(self, constants: torch.Tensor, time_part, gamma: float, t_grid: torch.Tensor, *,
@@ -106,9 +113,14 @@ class SecretCamouflage(Camouflage):
     def secrets(self) -> torch.Tensor:
         return self.scale * self.C
 
-    def __call__(self, t):
+    def raw(self, t):
+        """``C_i + H(t)``, ``(N, m, n)``."""
         H = 0 if self.time_part is None else self.time_part.raw(t).reshape(self.m, self.n)
-        return self.scale * (self.C + H)
+        return self.C + H
+
+    def raw_grid(self, t_grid):
+        """``C_i + H(t)`` on a grid, ``(N, T, m, n)``."""
+        return self._raw_grid(t_grid)
 
     def apparent(self) -> Camouflage:
         """The shared time-varying part ``s H(t)`` alone, ``(1, m, n)``: with it the apparent plant ``A~`` gives
@@ -118,10 +130,6 @@ class SecretCamouflage(Camouflage):
             return None
         return FunctionCamouflage(lambda t: self.scale * self.time_part.raw(t).reshape(1, self.m, self.n),
                                   self.m, self.n)
-
-    def grid_values(self, t_grid: torch.Tensor) -> torch.Tensor:
-        """``F_i`` on a grid, ``(N, T, m, n)``."""
-        return self.scale * self._raw_grid(t_grid)
 
 
 def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
@@ -149,18 +157,81 @@ class _Fixed:
         return torch.stack([self.fn(t) for t in t_grid])
 
 
-def sign_secret(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exact: bool = True) -> SecretCamouflage:
+def sign_secret(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exact: bool = True,
+                shrink: float = 1.0) -> SecretCamouflage:
     """The one-bit secret of a fixed design: ``F_+(t) = s F(t)``, ``F_-(t) = s (F(t) - 2 D)`` (the sign of the
     constant part ``D`` drawn uniformly, the time-varying part ``F - D`` shared), ``s <= 1`` the common scale
-    that keeps both draws within ``gamma``. ``cam=None`` (no camouflage): one draw, ``D = 0``."""
+    that keeps both draws within ``gamma``. ``cam=None`` (no camouflage): one draw, ``D = 0``. ``shrink``
+    ``rho in [0, 1]``: the draws ``s (F - D +- rho D)`` (the support pulled towards the shared part, see
+    :func:`shrink_support`)."""
     if cam is None:
         return SecretCamouflage(D.new_zeros(1, *D.shape), None, gamma, t_grid[:2], exact=True)
-    C = torch.stack([D, -D])
+    if not 0.0 <= shrink <= 1.0:
+        raise ParameterError(f"shrink: expected a factor in [0, 1], got {shrink}")
+    C = torch.stack([D, -D]) * shrink
     part = _Fixed(lambda t: cam(t).reshape(D.shape) - D)
     out = SecretCamouflage(C, part, gamma, t_grid, exact=exact)
     if float(out.scale) > 1.0:                    # the design used less than the bound: keep it as it was
         out.scale = out.scale.new_tensor(1.0)
     return out
+
+
+def support_abscissa(P: DesignProblem, E: torch.Tensor) -> torch.Tensor:
+    """The largest spectral abscissa of the alternative plants ``A + B (E_i - E_j)``, ``i != j``, of the secrets
+    ``E : (N, m, n)`` (the plants a record of draw ``i`` is also consistent with, (14.1)); 0-dim, ``-inf`` for
+    one draw (no alternative). Not differentiated (used by projection and backtracking only)."""
+    _check_secrets(P, E)
+    E = E.detach()
+    N = E.shape[0]
+    if N < 2:
+        return E.new_tensor(float("-inf"))
+    i, j = torch.triu_indices(N, N, 1, device=E.device)
+    D = E[i] - E[j]                                                          # the differences come in pairs +-D
+    A_alt = P.A + P.B @ torch.cat([D, -D])
+    return torch.linalg.eigvals(A_alt).real.amax()
+
+
+def abscissa_cap(P: DesignProblem, growth: float = SUPPORT_GROWTH) -> float:
+    """The admissible abscissa of an alternative plant, (14.4): ``max(abscissa(A), 0) + ln(growth) / (2 T_w)``
+    (an exact compensation under any hypothesis grows by at most ``growth`` in energy over the attack window
+    ``T_w`` beyond what it does under the real plant, or under a marginally stable one)."""
+    if not growth >= 1.0:
+        raise ParameterError(f"growth: expected an energy-growth factor >= 1, got {growth}")
+    a0 = float(torch.linalg.eigvals(P.A).real.amax())
+    return max(a0, 0.0) + math.log(growth) / (2.0 * P.T_window)
+
+
+def shrink_support(P: DesignProblem, make, *, cap: Optional[float] = None, iters: int = SHRINK_ITERS):
+    """Project a secret on the admissible supports (14.4) along its constants.
+
+    ``make(rho) -> SecretCamouflage`` builds the secret with its raw constants scaled by ``rho in [0, 1]`` (the
+    shared time-varying part unchanged; at ``rho = 0`` every draw is the same, the only plant is ``A``, which
+    meets the cap by construction). Returns ``(secret, rho, abscissa)``: ``rho = 1`` when ``make(1)`` is
+    admissible, otherwise the largest admissible ``rho`` found by bisection (``iters`` halvings; the lower end
+    of the bracket, admissible). ``cap`` defaults to :func:`abscissa_cap`.
+    """
+    cap = abscissa_cap(P) if cap is None else cap
+    with torch.no_grad():
+        sec = make(1.0)
+        a = float(support_abscissa(P, sec.secrets))
+        if a <= cap:
+            return sec, 1.0, a
+        lo, hi = 0.0, 1.0
+        best = make(0.0)
+        a_best = float(support_abscissa(P, best.secrets))
+        if not a_best <= cap:
+            raise InfeasibleDesignError(f"cap: the support shrunk to a single point still has an alternative plant "
+                                        f"of abscissa {a_best:.4g} > cap {cap:.4g} (the real plant's abscissa must "
+                                        f"be below the cap)")
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            s_mid = make(mid)
+            a_mid = float(support_abscissa(P, s_mid.secrets))
+            if a_mid <= cap:
+                lo, best, a_best = mid, s_mid, a_mid
+            else:
+                hi = mid
+    return best, lo, a_best
 
 
 @dataclass
@@ -211,16 +282,19 @@ def _check_secrets(P: DesignProblem, E: torch.Tensor) -> None:
         raise ShapeError(f"secrets: expected shape (N, {P.m}, {P.n}), got {tuple(E.shape)}")
 
 
-def _hypotheses(P: DesignProblem, E: torch.Tensor, apparent: torch.Tensor):
-    """The plants ``A~ - B E_j`` consistent with each apparent plant and their learner gains, ``(*a, N, ...)``."""
+def _hypotheses(P: DesignProblem, E: torch.Tensor, apparent: torch.Tensor, gain_grad: bool = False):
+    """The plants ``A~ - B E_j`` consistent with each apparent plant and their learner gains, ``(*a, N, ...)``;
+    ``gain_grad``: the gains carry the derivative of the Riccati solution (implicit function theorem)."""
     A_j = apparent.unsqueeze(-3) - P.B @ E                                    # (*a, N, n, n)
+    if gain_grad:
+        return A_j, lqr(A_j, P.B.expand(*A_j.shape[:-2], P.n, P.m), P.Q, P.R).K
     with torch.no_grad():
         K_j = lqr(A_j.detach(), P.B.expand(*A_j.shape[:-2], P.n, P.m), P.Q, P.R).K
     return A_j, K_j
 
 
 def expected_covert_damage(P: DesignProblem, E: torch.Tensor, guess: torch.Tensor, *, attack_dt: Optional[float] = None,
-                           apparent: Optional[torch.Tensor] = None):
+                           apparent: Optional[torch.Tensor] = None, gain_grad: bool = False):
     """``C(G)`` of (14.2) for secrets ``E : (N, m, n)``, apparent plants ``apparent : (*a, n, n)`` and guesses
     ``guess : (*g, m, n)`` (broadcast with ``*a``).
 
@@ -229,11 +303,13 @@ def expected_covert_damage(P: DesignProblem, E: torch.Tensor, guess: torch.Tenso
     learner's gains ``K_j = lqr(A~ - B E_j, B, Q, R)``), equally likely; with the guess ``G`` its compensation
     model is ``A~ - B G``. Returns ``(value (*ga,) = mean over j of the exact d_j, the per-hypothesis
     CovertDamage of batch (*ga, N), Gramians)``; differentiable in ``guess`` and ``E`` (Danskin's theorem,
-    docs/theory.md, section 9; the gains ``K_j`` are held fixed in the derivative).
+    docs/theory.md, section 9). The gains ``K_j`` depend on ``E`` too (the alternative plants move with the
+    secret); ``gain_grad=False`` holds them fixed in the derivative (the attacker's gradient in ``guess`` does
+    not need them), ``gain_grad=True`` differentiates through the Riccati equation (the designer's gradient).
     """
     _check_secrets(P, E)
     At = P.A + P.B @ E if apparent is None else apparent
-    A_j, K_j = _hypotheses(P, E, At)
+    A_j, K_j = _hypotheses(P, E, At, gain_grad)
     A_m = (At - P.B @ guess).unsqueeze(-3)                                    # (*ga, 1, n, n)
     gr = attack_gramians(A_j, P.B, K_j, A_m, P.B, P.Q, T_window=P.T_window, n_harmonics=P.n_harmonics,
                          dt=P.attack_dt if attack_dt is None else attack_dt)

@@ -6,17 +6,26 @@ The designer's variables are the raw constants ``C_1..C_N`` of its secret and th
 variable is its guess ``G`` of the secret (its compensation model ``A~ - B G``), and the value is the certified
 expected covert damage ``C(G)`` of (14.2) plus the exploration constraint penalty of the explorations (the real plant with every draw). Methods:
 
-* ``"stackelberg"``: every round the attacker's best response is recomputed
-  (:func:`~arrl_torch.design.certified.certified_damage`, warm-started), and the designer steps down ``C`` at
-  it (Danskin's theorem);
+* ``"stackelberg"``: a bilevel descent. The designer's objective is its true one, ``f(theta) = log V*(theta) +
+  penalty(theta)`` with ``V*`` the attacker's best-response damage (:func:`~arrl_torch.design.certified.certified_damage`,
+  warm-started); its gradient is the gradient of ``log C(theta, G) + penalty`` at the maximiser ``G = G*(theta)``
+  (envelope theorem); the step is a projected Armijo backtracking line search on ``f`` itself, so ``V*`` (with a
+  zero penalty) decreases monotonically;
 * ``"simultaneous"``: one gradient step each, at the same point (descent for the designer, ascent for the
   attacker);
 * ``"extragradient"``: both extrapolate half a step, then step from the start with the gradients there;
 * ``"optimistic"``: both step along ``2 g_k - g_(k-1)``.
 
-Every round reports the exploitability gap ``max_G C(G) - C(G_k)`` (the best response minus what the current
-attacker achieves) and the best-response damage; the game stops when the gap is below ``tol`` times the
-damage and the damage changed by less than ``tol`` (relative) over the last three rounds.
+Every round reports the exploitability gap ``max_G C(G) - C(G_k)`` (the best response minus what the attacker
+in play achieves: the previous best response in the Stackelberg game, the gradient player otherwise) and the
+best-response damage. Stopping rule (docs/theory.md, section 14): the game has *settled* when the gap is below
+``tol`` times the damage and the designer's problem is stationary, i.e. its first-order measure
+``||grad f|| ||theta||`` (the decrease of ``f`` per unit relative step; ``f`` is invariant to the scale of
+``theta``) is below ``stat_tol``, or no relative step down to ``lr_min`` gives an Armijo decrease.
+
+Every designer iterate is projected on the admissible supports (14.4) (``cap``): the constants are shrunk
+towards the shared part until every alternative plant ``A + B (E_i - E_j)`` has spectral abscissa at most ``cap``
+(:func:`~arrl_torch.design.certified.shrink_support`).
 
 The game is played on the class value (14.2) (``certified_damage(..., model_free=False)``): it is
 differentiable and it is where the secret acts. The certified number of the returned design is the model-free
@@ -26,19 +35,30 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import torch
 
 from ..errors import ParameterError
 from ..signals import FourierCamouflage
-from .certified import SecretCamouflage, certified_damage, expected_covert_damage
+from .certified import SecretCamouflage, abscissa_cap, certified_damage, expected_covert_damage, shrink_support
 from .problem import DesignProblem
 
-__all__ = ["GAME_METHODS", "StackelbergResult", "FourierTimePart", "secret_builder", "play_stackelberg"]
+__all__ = ["GAME_METHODS", "StackelbergResult", "FourierTimePart", "secret_builder", "play_stackelberg",
+           "STAT_TOL", "ARMIJO_C", "LR_MIN"]
 
 GAME_METHODS = ("stackelberg", "simultaneous", "extragradient", "optimistic")
+# Stationarity of the designer's problem: ||grad f|| ||theta|| below this (a relative step of 1 % lowers the
+# log-damage by at most 1e-4 to first order).
+STAT_TOL = 0.01
+# Armijo's sufficient-decrease fraction and the smallest relative step of the line search.
+ARMIJO_C = 1e-4
+LR_MIN = 1e-4
+# Projected-gradient iterations of the min-norm subgradient problem (a few pieces: converges in far fewer).
+QP_ITERS = 300
+# The line search starts each round from twice the last accepted step, at most this.
+LR_MAX = 0.5
 
 
 class FourierTimePart:
@@ -73,8 +93,10 @@ def secret_builder(P: DesignProblem, mask: Optional[torch.Tensor] = None, *, exa
 @dataclass
 class StackelbergResult:
     """params : the designer's final parameters; log : per-round dicts (``round``, ``damage`` = best-response
-    damage, ``gap``, ``attacker_damage``, ``penalty``, ``seconds``); gap_history, damage_history : lists;
-    settled : bool; guess : the attacker's final guess; seconds."""
+    damage, ``gap``, ``attacker_damage``, ``penalty``, ``objective`` = ``log damage + penalty``, ``stationarity``,
+    ``step``, ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
+    stationarity_history : lists; settled : bool (the stopping rule of the module docstring); stop_reason : str;
+    guess : the attacker's final guess; cap : the abscissa cap of the support (None: none); seconds."""
 
     params: list
     log: list
@@ -83,41 +105,139 @@ class StackelbergResult:
     settled: bool
     guess: torch.Tensor
     seconds: float
+    stop_reason: str = ""
+    stationarity_history: list = field(default_factory=list)
+    cap: Optional[float] = None
 
 
 def _value(P, build, params, G, attack_dt):
     cam = build(params)
-    v, _, _ = expected_covert_damage(P, cam.secrets, G, attack_dt=attack_dt)
+    v, _, _ = expected_covert_damage(P, cam.secrets, G, attack_dt=attack_dt, gain_grad=True)
     _, _, data = P.explore(cam)                       # the real plant, one exploration per draw
     return v, P.constraints(data).penalty.mean()
 
 
+def _penalty(P, build, params) -> float:
+    with torch.no_grad():
+        _, _, data = P.explore(build(params))
+        return float(P.constraints(data).penalty.mean())
+
+
+def _norm(ts: list) -> float:
+    return math.sqrt(sum(float((t ** 2).sum()) for t in ts))
+
+
 def _normalised(params: list, grads: list, lr: float) -> list:
     """A step of relative length ``lr`` along ``-grads`` (the coupling is invariant to the parameters' scale)."""
-    gn = math.sqrt(sum(float((g ** 2).sum()) for g in grads))
-    pn = math.sqrt(sum(float((p ** 2).sum()) for p in params))
+    gn, pn = _norm(grads), _norm(params)
     if not gn > 0 or not math.isfinite(gn):
         return [p.detach().clone() for p in params]
     return [(p - lr * pn / gn * g).detach() for p, g in zip(params, grads)]
 
 
+def _simplex_qp(Gram: torch.Tensor, lin: torch.Tensor, groups: list, iters: int = QP_ITERS) -> torch.Tensor:
+    """``argmin_lam lam'Gram lam + 2 lin'lam`` over a product of simplices (``groups``: index lists), by
+    projected gradient with step ``1 / (2 lambda_max(Gram))`` (small dense problems: numpy)."""
+    import numpy as np
+    Gm, b = Gram.detach().cpu().numpy(), lin.detach().cpu().numpy()
+    lam = np.zeros(Gm.shape[0])
+    for gi in groups:
+        lam[gi] = 1.0 / len(gi)
+    L = 2 * float(np.linalg.eigvalsh(Gm)[-1]) + 1e-300
+    for _ in range(iters):
+        y = lam - (2 * Gm @ lam + 2 * b) / L
+        for gi in groups:                             # Euclidean projection on each simplex
+            u = np.sort(y[gi])[::-1]
+            css = np.cumsum(u) - 1
+            r = int(np.nonzero(u - css / np.arange(1, len(gi) + 1) > 0)[0].max())
+            lam[gi] = np.maximum(y[gi] - css[r] / (r + 1), 0.0)
+    return torch.as_tensor(lam, dtype=Gram.dtype, device=Gram.device)
+
+
+def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
+    """The designer's steepest-descent direction at a kink of ``f = log V* + penalty``: the min-norm element of
+    the convex hull of the gradients of the ``rtol``-active pieces (docs/theory.md, section 14).
+
+    ``V* = (1/N) sum_i max_G C_i(G)`` (one guess per record ``i``); its pieces are ``C_i`` at the attacker's
+    candidate guesses as functions of the secret: the bets ``0``, the mean and every draw ``E_j`` (which move with
+    the secret) and the best response of ``br``, its nearest bet ``E_j`` plus the ascent's offset held fixed. At a
+    converged best response the offset's derivative vanishes and this is the envelope theorem's gradient; at an
+    unconverged one it is the derivative of the attacker's actual policy (bet, then the same offset). A piece is
+    active when it is within ``rtol`` of its record's maximum. Returns ``(direction list, number of
+    active pieces)``; one active piece per record gives the plain envelope gradient."""
+    ps = [p.clone().requires_grad_(True) for p in params]
+    cam = build(ps)
+    E = cam.secrets
+    N = E.shape[0]
+    Ed = E.detach()
+    # the attacker's guesses as functions of the secret, as certified_damage forms them: the bets E_j and the mean
+    # move with the secret, 0 does not; the refined best guess is its nearest bet plus the ascent's offset
+    Gb = br.guess.detach()                                                                      # (N, m, n)
+    near = torch.linalg.matrix_norm(Gb.unsqueeze(1) - Ed.unsqueeze(0)).argmin(1)                 # (N,)
+    refined = E[near] + (Gb - Ed[near])
+    guesses = torch.stack([refined] + [E[j].expand(N, P.m, P.n) for j in range(N)]
+                          + [torch.zeros_like(Gb), E.mean(0).expand(N, P.m, P.n)])            # (k, N, m, n)
+    vals, _, _ = expected_covert_damage(P, E, guesses, attack_dt=attack_dt, gain_grad=True)    # (k, N)
+    _, _, data = P.explore(cam)
+    pen = P.constraints(data).penalty.mean()
+    vd = vals.detach()
+    top = vd.amax(0)                                                                            # (N,)
+    V = float(top.mean())
+    active = [(k, i) for i in range(N) for k in range(vd.shape[0]) if vd[k, i] >= top[i] - rtol * abs(float(top[i]))]
+    flat = []
+    for k, i in active:
+        g = torch.autograd.grad(vals[k, i] / (N * max(V, 1e-300)), ps, retain_graph=True, allow_unused=True)
+        flat.append(torch.cat([(z if z is not None else torch.zeros_like(p)).reshape(-1) for z, p in zip(g, ps)]))
+    gpen = torch.autograd.grad(pen, ps, allow_unused=True) if pen.requires_grad else [None] * len(ps)
+    b = torch.cat([(z if z is not None else torch.zeros_like(p)).reshape(-1) for z, p in zip(gpen, ps)]).detach()
+    A = torch.stack(flat).detach()                                                              # (pieces, dim)
+    groups = [[a for a, (k, i) in enumerate(active) if i == r] for r in range(N)]
+    # the pieces of one record: the hull of their gradients; the records add (each with its own weights)
+    lam = _simplex_qp(A @ A.T, A @ b, groups)
+    d = lam @ A + b
+    out, o = [], 0
+    for p in params:
+        out.append(d[o:o + p.numel()].reshape(p.shape).to(p))
+        o += p.numel()
+    return out, len(active)
+
+
+def _projector(P, build, cap):
+    """``params -> (params, rho, abscissa)``: the constants ``params[0]`` shrunk on the admissible supports."""
+    def project(ps):
+        if cap is None:
+            return ps, 1.0, float("nan")
+        _, rho, a = shrink_support(P, lambda r: build([ps[0] * r, *ps[1:]]), cap=cap)
+        return [ps[0] * rho, *ps[1:]], rho, a
+    return project
+
+
 def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage], params: list, *,
                      method: str = "stackelberg", rounds: int = 20, lr: float = 0.05, lr_attacker: Optional[float] = None,
-                     tol: float = 0.01, br_steps: int = 10, attack_dt: Optional[float] = None,
+                     tol: float = 0.01, br_steps: int = 10, attack_dt: Optional[float] = None, cap="default",
+                     stat_tol: float = STAT_TOL, lr_min: float = LR_MIN,
                      log: Optional[Callable[[str], None]] = None) -> StackelbergResult:
-    """Play the game of the module docstring for at most ``rounds`` designer steps (relative step ``lr``; the
-    attacker's step in the gradient methods is ``lr_attacker``, default ``0.1 gamma``, along its normalised
-    gradient). The best response of every round is :func:`certified_damage` with ``br_steps`` ascent steps."""
+    """Play the game of the module docstring for at most ``rounds`` designer steps.
+
+    ``lr``: the designer's relative step (the first trial step of the Stackelberg line search; the fixed step of
+    the gradient methods); ``lr_attacker``: the attacker's step in the gradient methods (default ``0.1 gamma``,
+    along its normalised gradient); ``br_steps``: ascent steps of every best response (:func:`certified_damage`);
+    ``tol``: the gap tolerance relative to the damage; ``stat_tol``, ``lr_min``: the stationarity tolerance and
+    the smallest line-search step; ``cap``: the abscissa cap of the support, ``"default"``
+    (:func:`~arrl_torch.design.certified.abscissa_cap`), a float, or None (no constraint).
+    """
     if method not in GAME_METHODS:
         raise ParameterError(f"method: expected one of {GAME_METHODS}, got {method!r}")
+    if not rounds >= 0:
+        raise ParameterError(f"rounds: expected a non-negative number of designer steps, got {rounds}")
+    cap = abscissa_cap(P) if isinstance(cap, str) and cap == "default" else cap
+    project = _projector(P, build, cap)
     lr_a = 0.1 * P.gamma if lr_attacker is None else lr_attacker
-    params = [p.detach().clone() for p in params]
+    params, rho, absc = project([p.detach().clone() for p in params])
     with torch.no_grad():
         n_draws = build(params).N
     G = torch.zeros(n_draws, P.m, P.n, dtype=P.A.dtype, device=P.A.device)
-    prev = None
-    rows, t_start = [], time.time()
-    settled = False
+    t_start = time.time()
 
     def grads(ps, g):
         ps = [p.clone().requires_grad_(True) for p in ps]
@@ -129,43 +249,80 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
         gg = torch.autograd.grad(v, g)[0]
         return list(gp), gg, float(v.detach()), float(pen.detach())
 
-    for rnd in range(rounds + 1):
+    def best_response(ps, init):
         with torch.no_grad():
-            secrets = build(params).secrets
-        br = certified_damage(P, secrets, steps=br_steps, init=G, attack_dt=attack_dt, model_free=False)
-        with torch.no_grad():
-            cur, _, _ = expected_covert_damage(P, secrets, G, attack_dt=attack_dt)
-        cur = cur.mean()
-        gap = max(br.value - float(cur), 0.0)
-        rows.append(dict(round=rnd, damage=br.value, gap=gap, attacker_damage=float(cur), lower=br.lower,
-                         seconds=time.time() - t_start))
+            secrets = build(ps).secrets
+        return certified_damage(P, secrets, steps=br_steps, init=init, attack_dt=attack_dt, model_free=False)
+
+    def row(rnd, br, pen, step, backtracks):
+        cur = br.candidates["warm"]                   # the attacker in play against this design
+        gap = max(br.value - cur, 0.0)
+        r = dict(round=rnd, damage=br.value, gap=gap, attacker_damage=cur, lower=br.lower, penalty=pen,
+                 objective=math.log(max(br.value, 1e-300)) + pen, stationarity=None, step=step, backtracks=backtracks,
+                 support_abscissa=absc, shrink=rho, seconds=time.time() - t_start)
         if log:
-            log(f"  [{method}] round {rnd:3d}  best response {br.value:.5g}  attacker {float(cur):.5g}  "
-                f"gap {gap:.3g}  ({rows[-1]['seconds']:.0f} s)")
-        ds = [r["damage"] for r in rows[-3:]]
-        if len(rows) >= 3 and gap <= tol * br.value and max(ds) - min(ds) <= tol * br.value:
-            settled = True
-            break
-        if rnd == rounds:
-            break
+            log(f"  [{method}] round {rnd:3d}  best response {br.value:.6g}  attacker {cur:.6g}  gap {gap:.3g} "
+                f"({gap / max(br.value, 1e-300):.2%})  step {step:.3g}  abscissa {absc:.3g}  ({r['seconds']:.0f} s)")
+        return r
+
+    br = best_response(params, G)
+    rows = [row(0, br, _penalty(P, build, params), 0.0, 0)]
+    settled, reason = False, f"round limit {rounds} reached"
+    step, prev = lr, None
+    for rnd in range(1, rounds + 2):
+        last = rows[-1]
+        gap_ok = last["gap"] <= tol * last["damage"]
+        if rnd > rounds and not gap_ok:
+            break                                     # not settled whatever the stationarity: no gradient needed
         if method == "stackelberg":
             G = br.guess.clone()
-            gp, _, _, pen = grads(params, G)
-            rows[-1]["penalty"] = pen
-            params = _normalised(params, gp, lr)
-        elif method == "simultaneous":
-            gp, gg, _, pen = grads(params, G)
-            rows[-1]["penalty"] = pen
+        if method == "stackelberg":
+            gp, n_active = _min_norm_subgradient(P, build, params, br, tol, attack_dt)
+            last["active_pieces"] = n_active
+        else:
+            gp, gg, _, _ = grads(params, G)
+        stat = _norm(gp) * _norm(params)
+        last["stationarity"] = stat
+        if log:
+            log(f"  [{method}] round {rnd - 1:3d}  stationarity ||grad f|| ||theta|| = {stat:.3g}")
+        if gap_ok and stat <= stat_tol:
+            settled, reason = True, f"gap below {tol:g} x damage and stationarity {stat:.3g} <= {stat_tol:g}"
+            break
+        if rnd > rounds:
+            break
+        backtracks = 0
+        if method == "stackelberg":
+            # projected Armijo backtracking on the designer's true objective f = log V* + penalty
+            step = min(2.0 * step, LR_MAX) if rnd > 1 else lr
+            while True:
+                trial, rho_t, absc_t = project(_normalised(params, gp, step))
+                br_t = best_response(trial, G)
+                pen_t = _penalty(P, build, trial)
+                f_t = math.log(max(br_t.value, 1e-300)) + pen_t
+                pred = sum(float((g * (p - q)).sum()) for g, p, q in zip(gp, params, trial))
+                if math.isfinite(f_t) and f_t <= last["objective"] - ARMIJO_C * max(pred, 0.0):
+                    break
+                backtracks += 1
+                step *= 0.5
+                if step < lr_min:
+                    br_t = None
+                    break
+            if br_t is None:
+                settled = gap_ok
+                reason = (f"no Armijo decrease for relative steps down to {lr_min:g} (stationary to that resolution; "
+                          f"stationarity measure {stat:.3g}); gap {'below' if gap_ok else 'above'} {tol:g} x damage")
+                break
+            params, br, rho, absc = trial, br_t, rho_t, absc_t
+            rows.append(row(rnd, br, pen_t, step, backtracks))
+            continue
+        if method == "simultaneous":
             params, G = _normalised(params, gp, lr), _ascent(G, gg, lr_a)
         elif method == "extragradient":
-            gp, gg, _, pen = grads(params, G)
-            rows[-1]["penalty"] = pen
             p_half, G_half = _normalised(params, gp, 0.5 * lr), _ascent(G, gg, 0.5 * lr_a)
+            p_half = project(p_half)[0]
             gp2, gg2, _, _ = grads(p_half, G_half)
             params, G = _normalised(params, gp2, lr), _ascent(G, gg2, lr_a)
         else:                                                                 # optimistic
-            gp, gg, _, pen = grads(params, G)
-            rows[-1]["penalty"] = pen
             if prev is not None:
                 gp_o = [2 * a - b for a, b in zip(gp, prev[0])]
                 gg_o = 2 * gg - prev[1]
@@ -173,9 +330,13 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
                 gp_o, gg_o = gp, gg
             prev = (gp, gg)
             params, G = _normalised(params, gp_o, lr), _ascent(G, gg_o, lr_a)
+        params, rho, absc = project(params)
+        br = best_response(params, G)
+        rows.append(row(rnd, br, _penalty(P, build, params), lr, 0))
     return StackelbergResult(params=params, log=rows, gap_history=[r["gap"] for r in rows],
                              damage_history=[r["damage"] for r in rows], settled=settled, guess=G,
-                             seconds=time.time() - t_start)
+                             seconds=time.time() - t_start, stop_reason=reason,
+                             stationarity_history=[r["stationarity"] for r in rows], cap=cap)
 
 
 def _ascent(G: torch.Tensor, g: torch.Tensor, step: float) -> torch.Tensor:
