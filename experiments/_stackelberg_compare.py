@@ -2,8 +2,9 @@
 
     python experiments/_stackelberg_compare.py --system consensus --rounds 15 --out results/stackelberg_consensus.json
 
-Writes ``{method: {gap_history, damage_history, settled, seconds}}``; used for the comparison in the closing
-notes of experiments/camouflage_design.py (its own run plays the Stackelberg game only).
+Writes ``{method: {gap_history, damage_history, stationarity_history, settled, stop_reason, seconds, log}}``; used
+for the comparison in docs/theory.md, section 14 (experiments/camouflage_design.py plays the Stackelberg game only).
+Every method projects the designer on the admissible supports (the abscissa cap of the alternative plants).
 """
 from __future__ import annotations
 
@@ -30,6 +31,9 @@ def main(argv=None):
     p.add_argument("--br-steps", type=int, default=5)
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--methods", nargs="*", default=list(GAME_METHODS))
+    p.add_argument("--attack-dt", type=float, default=None, help="attack-window step of the class values "
+                   "(default the problem's; 0.1 is the quick consensus setting)")
+    p.add_argument("--no-cap", action="store_true", help="no abscissa cap on the support")
     p.add_argument("--out", default="results/stackelberg_compare.json")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -41,9 +45,12 @@ def main(argv=None):
     out = {}
     for m in a.methods:
         r = play_stackelberg(P, secret_builder(P, mask), [torch.cat([C, -C]), H.clone()], method=m, rounds=a.rounds,
-                             lr=a.lr, br_steps=a.br_steps, log=lambda s: print(s, flush=True))
-        out[m] = dict(gap_history=r.gap_history, damage_history=r.damage_history, settled=r.settled,
-                      seconds=r.seconds, log=r.log)
+                             lr=a.lr, br_steps=a.br_steps, attack_dt=a.attack_dt, cap=None if a.no_cap else "default",
+                             log=lambda s: print(s, flush=True))
+        out[m] = dict(gap_history=r.gap_history, damage_history=r.damage_history,
+                      stationarity_history=r.stationarity_history, settled=r.settled, stop_reason=r.stop_reason,
+                      cap=r.cap, seconds=r.seconds, log=r.log)
+        print(f"{m}: settled {r.settled} ({r.stop_reason}), {len(r.log) - 1} steps, {r.seconds:.0f} s", flush=True)
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(a.out).write_text(json.dumps(out, indent=1))
     return out

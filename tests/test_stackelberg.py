@@ -118,15 +118,17 @@ def test_envelope_gradient_matches_the_best_response_derivative():
 
 
 def test_stackelberg_descends_monotonically_and_respects_the_cap():
-    """Armijo on the designer's true objective: the best-response damage never rises (the penalty is zero
-    here); every iterate's support meets the cap; the stop reason agrees with the stopping rule."""
+    """Armijo on the designer's true objective ``log V* + penalty``: it never rises, nor does the best-response
+    damage while the penalty is zero; every iterate's support meets the cap; the stopping rule holds."""
     P = _problem(0, unstable=True)
     build = secret_builder(P)
     res = play_stackelberg(P, build, _start(P, 3, scale=3.0), rounds=4, br_steps=0, lr=0.05)
     cap = abscissa_cap(P)
     dmg = res.damage_history
-    assert all(r["penalty"] == 0 for r in res.log)
-    assert all(b <= a * (1 + 1e-12) for a, b in zip(dmg, dmg[1:]))
+    assert len(res.log) >= 3
+    for a, b in zip(res.log, res.log[1:]):                # the damage falls wherever the penalty does not move
+        if a["penalty"] == b["penalty"] == 0:
+            assert b["damage"] <= a["damage"] * (1 + 1e-12)
     assert all(r["support_abscissa"] <= cap for r in res.log)
     assert res.log[0]["shrink"] < 1.0                       # the start was inadmissible and was projected
     for a, b in zip(res.log, res.log[1:]):                # every accepted step met the sufficient decrease

@@ -260,6 +260,7 @@ class CertifiedDamage:
     lower: float
     gap: float
     candidates: dict = field(default_factory=dict)
+    candidate_table: Optional[torch.Tensor] = None
     history: list = field(default_factory=list)
     realised: Optional[float] = None
     resolved: bool = True
@@ -411,7 +412,8 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
             reasons.append("the Riccati equation of the model-free bound escapes or overflows for every residual "
                            "multiplier on some hypothesis plant: no finite bound")
     return CertifiedDamage(value=value, guess=best_g, per_draw=v.detach(), lower=lower,
-                           gap=value - lower, candidates=cand_vals, history=hist, realised=realised,
+                           gap=value - lower, candidates=cand_vals, candidate_table=vals.detach(), history=hist,
+                           realised=realised,
                            resolved=resolved, best_response=best_response,
                            model_free_per_draw=mf_per, unresolved_reason="; ".join(reasons) or None)
 

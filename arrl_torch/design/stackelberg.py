@@ -170,23 +170,37 @@ def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
     E = cam.secrets
     N = E.shape[0]
     Ed = E.detach()
+    # the pieces' values per record, from the best response (no new evaluation): row 0 the refined best guess,
+    # then the bets 0, the mean and every E_j (certified_damage's candidate order; the stale warm start is no bet)
+    tab = torch.cat([br.per_draw.detach()[None], br.candidate_table[:N + 2]])                  # (k, N)
+    top = tab.amax(0)
+    V = float(top.mean())
     # the attacker's guesses as functions of the secret, as certified_damage forms them: the bets E_j and the mean
-    # move with the secret, 0 does not; the refined best guess is its nearest bet plus the ascent's offset
+    # move with the secret, 0 does not; the refined best guess is its nearest candidate (its origin) plus the
+    # ascent's offset, and replaces that candidate
     Gb = br.guess.detach()                                                                      # (N, m, n)
-    near = torch.linalg.matrix_norm(Gb.unsqueeze(1) - Ed.unsqueeze(0)).argmin(1)                 # (N,)
-    refined = E[near] + (Gb - Ed[near])
-    guesses = torch.stack([refined] + [E[j].expand(N, P.m, P.n) for j in range(N)]
-                          + [torch.zeros_like(Gb), E.mean(0).expand(N, P.m, P.n)])            # (k, N, m, n)
-    vals, _, _ = expected_covert_damage(P, E, guesses, attack_dt=attack_dt, gain_grad=True)    # (k, N)
+    cands = [lambda X: torch.zeros_like(X[0]), lambda X: X.mean(0)] + [lambda X, j=j: X[j] for j in range(N)]
+    origin = [int(torch.stack([torch.linalg.matrix_norm(Gb[i] - c(Ed)) for c in cands]).argmin()) for i in range(N)]
+    active = [(k, i) for i in range(N) for k in range(tab.shape[0]) if k != origin[i] + 1
+              and (k == 0 or tab[k, i] >= top[i] - rtol * abs(float(top[i])))]
+
+    def guess(k, i):
+        if k == 0:
+            c = cands[origin[i]]
+            return c(E) + (Gb[i] - c(Ed))
+        return cands[k - 1](E)
+    ii = torch.tensor([i for _, i in active], device=E.device)
+    vals, _, _ = expected_covert_damage(P, E, torch.stack([guess(k, i) for k, i in active]), attack_dt=attack_dt,
+                                        apparent=P.A + P.B @ E[ii], gain_grad=True)             # (pieces,)
     _, _, data = P.explore(cam)
     pen = P.constraints(data).penalty.mean()
-    vd = vals.detach()
-    top = vd.amax(0)                                                                            # (N,)
-    V = float(top.mean())
-    active = [(k, i) for i in range(N) for k in range(vd.shape[0]) if vd[k, i] >= top[i] - rtol * abs(float(top[i]))]
+    w = 1.0 / (N * max(V, 1e-300))
+    if len(active) == N:                              # one piece per record: the plain (envelope) gradient
+        g = torch.autograd.grad(w * vals.sum() + pen, ps, allow_unused=True)
+        return [(z if z is not None else torch.zeros_like(p)).detach() for z, p in zip(g, params)], N
     flat = []
-    for k, i in active:
-        g = torch.autograd.grad(vals[k, i] / (N * max(V, 1e-300)), ps, retain_graph=True, allow_unused=True)
+    for a in range(len(active)):
+        g = torch.autograd.grad(w * vals[a], ps, retain_graph=True, allow_unused=True)
         flat.append(torch.cat([(z if z is not None else torch.zeros_like(p)).reshape(-1) for z, p in zip(g, ps)]))
     gpen = torch.autograd.grad(pen, ps, allow_unused=True) if pen.requires_grad else [None] * len(ps)
     b = torch.cat([(z if z is not None else torch.zeros_like(p)).reshape(-1) for z, p in zip(gpen, ps)]).detach()
