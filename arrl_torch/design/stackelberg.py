@@ -17,8 +17,11 @@ expected covert damage ``C(G)`` of (14.2) plus the exploration constraint penalt
 * ``"optimistic"``: both step along ``2 g_k - g_(k-1)``.
 
 Every round reports the exploitability gap ``max_G C(G) - C(G_k)`` (the best response minus what the attacker
-in play achieves: the previous best response in the Stackelberg game, the gradient player otherwise) and the
-best-response damage. Stopping rule (docs/theory.md, section 14): the game has *settled* when the gap is below
+in play achieves) and the best-response damage. The attacker in play is the gradient player's guess in the
+gradient methods; in the Stackelberg game it is the previous best response as a policy (per record the same
+bet on a draw, ``0`` or the mean, with the same offset, against the new published distribution: the attacker
+knows the distribution, so a bet on draw ``j`` moves with ``E_j``), and ``stale_gap`` is the gap of the previous
+best response held as a fixed matrix. Stopping rule (docs/theory.md, section 14): the game has *settled* when the gap is below
 ``tol`` times the damage and the designer's problem is stationary, i.e. its first-order measure
 ``||grad f|| ||theta||`` (the decrease of ``f`` per unit relative step; ``f`` is invariant to the scale of
 ``theta``) is below ``stat_tol``, or no relative step down to ``lr_min`` gives an Armijo decrease.
@@ -93,9 +96,10 @@ def secret_builder(P: DesignProblem, mask: Optional[torch.Tensor] = None, *, exa
 @dataclass
 class StackelbergResult:
     """params : the designer's final parameters; log : per-round dicts (``round``, ``damage`` = best-response
-    damage, ``gap``, ``attacker_damage``, ``penalty``, ``objective`` = ``log damage + penalty``, ``stationarity``,
+    damage, ``gap``, ``stale_gap``, ``attacker_damage``, ``penalty``, ``objective`` = ``log damage + penalty``,
+    ``stationarity``,
     ``step``, ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
-    stationarity_history : lists; settled : bool (the stopping rule of the module docstring); stop_reason : str;
+    stationarity_history, stale_gap_history : lists; settled : bool (the stopping rule of the module docstring); stop_reason : str;
     guess : the attacker's final guess; cap : the abscissa cap of the support (None: none); seconds."""
 
     params: list
@@ -107,6 +111,7 @@ class StackelbergResult:
     seconds: float
     stop_reason: str = ""
     stationarity_history: list = field(default_factory=list)
+    stale_gap_history: list = field(default_factory=list)
     cap: Optional[float] = None
 
 
@@ -179,7 +184,7 @@ def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
     # move with the secret, 0 does not; the refined best guess is its nearest candidate (its origin) plus the
     # ascent's offset, and replaces that candidate
     Gb = br.guess.detach()                                                                      # (N, m, n)
-    cands = [lambda X: torch.zeros_like(X[0]), lambda X: X.mean(0)] + [lambda X, j=j: X[j] for j in range(N)]
+    cands = _candidates(N)
     origin = [int(torch.stack([torch.linalg.matrix_norm(Gb[i] - c(Ed)) for c in cands]).argmin()) for i in range(N)]
     active = [(k, i) for i in range(N) for k in range(tab.shape[0]) if k != origin[i] + 1
               and (k == 0 or tab[k, i] >= top[i] - rtol * abs(float(top[i])))]
@@ -214,6 +219,22 @@ def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
         out.append(d[o:o + p.numel()].reshape(p.shape).to(p))
         o += p.numel()
     return out, len(active)
+
+
+def _candidates(N: int) -> list:
+    """The attacker's candidate guesses as functions of the secrets ``E : (N, m, n)``, in certified_damage's
+    order: 0, the mean of the draws, every draw ``E_j`` (a bet on draw ``j``)."""
+    return [lambda X: torch.zeros_like(X[0]), lambda X: X.mean(0)] + [lambda X, j=j: X[j] for j in range(N)]
+
+
+def _policy(G: torch.Tensor, E: torch.Tensor):
+    """The best response ``G : (N, m, n)`` (one guess per record) at the secrets ``E`` as a policy: per record its
+    nearest candidate (a bet) plus the offset. Returns ``E' -> (N, m, n)``, the same bets with the same offsets
+    against new secrets ``E'`` (the attacker knows the published distribution, so its bet moves with it)."""
+    cands = _candidates(E.shape[0])
+    origin = [int(torch.stack([torch.linalg.matrix_norm(G[i] - c(E)) for c in cands]).argmin()) for i in range(G.shape[0])]
+    offset = torch.stack([G[i] - cands[o](E) for i, o in enumerate(origin)])
+    return lambda E2: torch.stack([cands[o](E2) for o in origin]) + offset
 
 
 def _projector(P, build, cap):
@@ -268,19 +289,26 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
             secrets = build(ps).secrets
         return certified_damage(P, secrets, steps=br_steps, init=init, attack_dt=attack_dt, model_free=False)
 
-    def row(rnd, br, pen, step, backtracks):
+    def row(rnd, br, pen, step, backtracks, ps, stale=None):
         cur = br.candidates["warm"]                   # the attacker in play against this design
         gap = max(br.value - cur, 0.0)
-        r = dict(round=rnd, damage=br.value, gap=gap, attacker_damage=cur, lower=br.lower, penalty=pen,
+        if stale is None:
+            stale_gap = gap
+        else:                                         # the previous best response as a fixed matrix
+            with torch.no_grad():
+                v, _, _ = expected_covert_damage(P, build(ps).secrets, stale, attack_dt=attack_dt)
+            stale_gap = max(br.value - float(v.mean()), 0.0)
+        r = dict(round=rnd, damage=br.value, gap=gap, stale_gap=stale_gap, attacker_damage=cur, lower=br.lower, penalty=pen,
                  objective=math.log(max(br.value, 1e-300)) + pen, stationarity=None, step=step, backtracks=backtracks,
                  support_abscissa=absc, shrink=rho, seconds=time.time() - t_start)
         if log:
             log(f"  [{method}] round {rnd:3d}  best response {br.value:.6g}  attacker {cur:.6g}  gap {gap:.3g} "
-                f"({gap / max(br.value, 1e-300):.2%})  step {step:.3g}  abscissa {absc:.3g}  ({r['seconds']:.0f} s)")
+                f"({gap / max(br.value, 1e-300):.2%}; fixed-matrix {stale_gap / max(br.value, 1e-300):.2%})  step {step:.3g}  "
+                f"abscissa {absc:.3g}  ({r['seconds']:.0f} s)")
         return r
 
     br = best_response(params, G)
-    rows = [row(0, br, _penalty(P, build, params), 0.0, 0)]
+    rows = [row(0, br, _penalty(P, build, params), 0.0, 0, params)]
     settled, reason = False, f"round limit {rounds} reached"
     step, prev = lr, None
     for rnd in range(1, rounds + 2):
@@ -290,6 +318,8 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
             break                                     # not settled whatever the stationarity: no gradient needed
         if method == "stackelberg":
             G = br.guess.clone()
+            with torch.no_grad():
+                policy = _policy(G, build(params).secrets)
         if method == "stackelberg":
             gp, n_active = _min_norm_subgradient(P, build, params, br, tol, attack_dt)
             last["active_pieces"] = n_active
@@ -310,7 +340,9 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
             step = min(2.0 * step, LR_MAX) if rnd > 1 else lr
             while True:
                 trial, rho_t, absc_t = project(_normalised(params, gp, step))
-                br_t = best_response(trial, G)
+                with torch.no_grad():
+                    E_t = build(trial).secrets
+                br_t = best_response(trial, policy(E_t))
                 pen_t = _penalty(P, build, trial)
                 f_t = math.log(max(br_t.value, 1e-300)) + pen_t
                 pred = sum(float((g * (p - q)).sum()) for g, p, q in zip(gp, params, trial))
@@ -327,7 +359,7 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
                           f"stationarity measure {stat:.3g}); gap {'below' if gap_ok else 'above'} {tol:g} x damage")
                 break
             params, br, rho, absc = trial, br_t, rho_t, absc_t
-            rows.append(row(rnd, br, pen_t, step, backtracks))
+            rows.append(row(rnd, br, pen_t, step, backtracks, params, stale=G))
             continue
         if method == "simultaneous":
             params, G = _normalised(params, gp, lr), _ascent(G, gg, lr_a)
@@ -346,11 +378,12 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
             params, G = _normalised(params, gp_o, lr), _ascent(G, gg_o, lr_a)
         params, rho, absc = project(params)
         br = best_response(params, G)
-        rows.append(row(rnd, br, _penalty(P, build, params), lr, 0))
+        rows.append(row(rnd, br, _penalty(P, build, params), lr, 0, params))
     return StackelbergResult(params=params, log=rows, gap_history=[r["gap"] for r in rows],
                              damage_history=[r["damage"] for r in rows], settled=settled, guess=G,
                              seconds=time.time() - t_start, stop_reason=reason,
-                             stationarity_history=[r["stationarity"] for r in rows], cap=cap)
+                             stationarity_history=[r["stationarity"] for r in rows],
+                             stale_gap_history=[r["stale_gap"] for r in rows], cap=cap)
 
 
 def _ascent(G: torch.Tensor, g: torch.Tensor, step: float) -> torch.Tensor:
