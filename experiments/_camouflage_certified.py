@@ -81,7 +81,8 @@ def run_certified(P, cams, ccfg, mask, log) -> dict:
             f"draw-independent attack {cert.lower:.4g})  learned "
             + ", ".join(f"{k} {v:.4g}" if v is not None else f"{k} failed" for k, v in learned[name].items()))
     stack = dict(gap_history=game.gap_history, damage_history=game.damage_history, settled=game.settled,
-                 stop_reason=game.stop_reason, stationarity_history=game.stationarity_history, cap=game.cap,
+                 stop_reason=game.stop_reason, stationarity_history=game.stationarity_history,
+                 stale_gap_history=game.stale_gap_history, cap=game.cap,
                  log=game.log, seconds=game.seconds)
     return dict(certified=certified, certified_details=details, learned_damage=learned, stackelberg=stack)
 
@@ -104,7 +105,8 @@ def certified_checks(P, c: dict) -> tuple[dict, dict]:
                 f"final exploitability gap {gap:.4g} = {gap / max(dmg, 1e-300):.3%} of the best-response damage "
                 f"{dmg:.4g} after {len(s['gap_history']) - 1} designer steps; gap per round: "
                 + ", ".join(f"{z:.3g}" for z in s["gap_history"]) + "; damage per round: "
-                + ", ".join(f"{z:.5g}" for z in s["damage_history"]))
+                + ", ".join(f"{z:.5g}" for z in s["damage_history"]) + "; stationarity ||grad f|| ||theta|| per round: "
+                + ", ".join("-" if z is None else f"{z:.3g}" for z in s["stationarity_history"]))
     return learned, game
 
 
