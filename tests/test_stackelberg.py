@@ -136,3 +136,18 @@ def test_stackelberg_descends_monotonically_and_respects_the_cap():
     assert 0 < ARMIJO_C < 1
     if res.settled:
         assert res.gap_history[-1] <= 0.01 * dmg[-1]
+
+
+def test_policy_keeps_the_bet_and_the_offset():
+    """The attacker in play is its previous best response as a policy: the same bet (a draw, 0 or the mean) with
+    the same offset against the new published distribution."""
+    from arrl_torch.design.stackelberg import _policy
+    g = torch.Generator().manual_seed(4)
+    E = torch.randn(3, 2, 3, generator=g, **DT64)
+    d = 1e-3 * torch.randn(3, 2, 3, generator=g, **DT64)
+    G = torch.stack([E[2] + d[0], E.mean(0) + d[1], d[2]])            # bets: draw 2, the mean, 0
+    pol = _policy(G, E)
+    assert torch.allclose(pol(E), G, rtol=0, atol=1e-15)
+    E2 = torch.randn(3, 2, 3, generator=g, **DT64)
+    ref = torch.stack([E2[2] + d[0], E2.mean(0) + d[1], d[2]])
+    assert torch.allclose(pol(E2), ref, rtol=0, atol=1e-15)

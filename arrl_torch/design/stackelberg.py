@@ -148,7 +148,9 @@ def _simplex_qp(Gram: torch.Tensor, lin: torch.Tensor, groups: list, iters: int 
     lam = np.zeros(Gm.shape[0])
     for gi in groups:
         lam[gi] = 1.0 / len(gi)
-    L = 2 * float(np.linalg.eigvalsh(Gm)[-1]) + 1e-300
+    L = 2 * float(np.linalg.eigvalsh(Gm)[-1])
+    if not L > 0:                                     # every piece's gradient is zero: any weights do
+        return torch.as_tensor(lam, dtype=Gram.dtype, device=Gram.device)
     for _ in range(iters):
         y = lam - (2 * Gm @ lam + 2 * b) / L
         for gi in groups:                             # Euclidean projection on each simplex
