@@ -6,7 +6,8 @@ import torch
 
 from arrl_torch.design import ConstantCamouflage, FourierCamouflage, MLPCamouflage, PiecewiseLinearCamouflage, mlp_init
 from arrl_torch.design.certified import (LEARNED_ATTACKERS, SecretCamouflage, abscissa_cap, certified_damage,
-                                         constant_part, learned_damage, shrink_support, sign_secret, support_abscissa)
+                                         constant_part, learned_damage, shrink_support, sign_secret_family,
+                                         support_abscissa)
 from arrl_torch.design.stackelberg import play_stackelberg, secret_builder
 
 CERT_DESIGNS = ("none", "paper", "constant", "optimized_id", "optimized_game", "stackelberg")
@@ -48,10 +49,9 @@ def run_certified(P, cams, ccfg, mask, log) -> dict:
     for name in CERT_DESIGNS[:-1]:
         # the admissible support (14.4): the sign secret's constants shrunk until every alternative plant
         # A + B (E_i - E_j) has abscissa <= cap (rho = 1: the design's own sign secret is admissible)
-        D = design_constant_part(P, name, cams[name])
-        free = float(support_abscissa(P, sign_secret(cams[name], D, P.gamma, tg).secrets))
-        secrets[name], rho, a = shrink_support(P, lambda r, c=cams[name], D=D: sign_secret(c, D, P.gamma, tg, shrink=r),
-                                               cap=cap)
+        make = sign_secret_family(cams[name], design_constant_part(P, name, cams[name]), P.gamma, tg)
+        free = float(support_abscissa(P, make(1.0).secrets))
+        secrets[name], rho, a = shrink_support(P, make, cap=cap)
         support[name] = dict(cap=cap, shrink=rho, abscissa=a, abscissa_unconstrained=free)
     # The Stackelberg design: pairs +-C of random masked constants and a small shared harmonic part.
     g = torch.Generator().manual_seed(7)

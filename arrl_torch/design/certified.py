@@ -44,7 +44,7 @@ from .problem import DesignProblem
 
 __all__ = ["SecretCamouflage", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
            "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage", "SUPPORT_GROWTH",
-           "support_abscissa", "abscissa_cap", "shrink_support"]
+           "support_abscissa", "abscissa_cap", "shrink_support", "sign_secret_family"]
 
 # A draw-independent attack counts as covert on a draw when its residual energy is within this margin of eps.
 FEASIBLE_RTOL = 1e-9
@@ -145,16 +145,38 @@ def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
 
 
 class _Fixed:
-    """A time part given by its values (raw(t) by interpolation is not needed: only grids are evaluated)."""
+    """A time part given by a function of ``t``; its values on the grid ``t_grid`` (the tensor itself, held) are
+    computed once (the support projection rebuilds the secret many times on that grid)."""
 
-    def __init__(self, fn):
-        self.fn = fn
+    def __init__(self, fn, t_grid: Optional[torch.Tensor] = None):
+        self.fn, self.grid, self.values = fn, t_grid, None
 
     def raw(self, t):
         return self.fn(t)
 
     def raw_grid(self, t_grid):
+        if t_grid is self.grid:
+            if self.values is None:
+                self.values = torch.stack([self.fn(t) for t in t_grid])
+            return self.values
         return torch.stack([self.fn(t) for t in t_grid])
+
+
+def sign_secret_family(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exact: bool = True):
+    """``rho -> sign_secret(cam, D, gamma, t_grid, shrink=rho)`` sharing one time part (the design's values on the
+    grid are computed once: the support projection, :func:`shrink_support`, builds the secret many times)."""
+    if cam is None:
+        return lambda rho=1.0: SecretCamouflage(D.new_zeros(1, *D.shape), None, gamma, t_grid[:2], exact=True)
+    part = _Fixed(lambda t: cam(t).reshape(D.shape) - D, t_grid)
+
+    def make(rho: float = 1.0) -> SecretCamouflage:
+        if not 0.0 <= rho <= 1.0:
+            raise ParameterError(f"shrink: expected a factor in [0, 1], got {rho}")
+        out = SecretCamouflage(torch.stack([D, -D]) * rho, part, gamma, t_grid, exact=exact)
+        if float(out.scale) > 1.0:                # the design used less than the bound: keep it as it was
+            out.scale = out.scale.new_tensor(1.0)
+        return out
+    return make
 
 
 def sign_secret(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exact: bool = True,
@@ -163,17 +185,8 @@ def sign_secret(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exa
     constant part ``D`` drawn uniformly, the time-varying part ``F - D`` shared), ``s <= 1`` the common scale
     that keeps both draws within ``gamma``. ``cam=None`` (no camouflage): one draw, ``D = 0``. ``shrink``
     ``rho in [0, 1]``: the draws ``s (F - D +- rho D)`` (the support pulled towards the shared part, see
-    :func:`shrink_support`)."""
-    if cam is None:
-        return SecretCamouflage(D.new_zeros(1, *D.shape), None, gamma, t_grid[:2], exact=True)
-    if not 0.0 <= shrink <= 1.0:
-        raise ParameterError(f"shrink: expected a factor in [0, 1], got {shrink}")
-    C = torch.stack([D, -D]) * shrink
-    part = _Fixed(lambda t: cam(t).reshape(D.shape) - D)
-    out = SecretCamouflage(C, part, gamma, t_grid, exact=exact)
-    if float(out.scale) > 1.0:                    # the design used less than the bound: keep it as it was
-        out.scale = out.scale.new_tensor(1.0)
-    return out
+    :func:`shrink_support`; :func:`sign_secret_family` for many ``rho``)."""
+    return sign_secret_family(cam, D, gamma, t_grid, exact=exact)(shrink)
 
 
 def support_abscissa(P: DesignProblem, E: torch.Tensor) -> torch.Tensor:
