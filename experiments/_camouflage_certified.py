@@ -6,7 +6,7 @@ import torch
 
 from arrl_torch.design import ConstantCamouflage, FourierCamouflage, MLPCamouflage, PiecewiseLinearCamouflage, mlp_init
 from arrl_torch.design.certified import (LEARNED_ATTACKERS, SecretCamouflage, abscissa_cap, certified_damage,
-                                         constant_part, learned_damage, shrink_support, sign_secret_family,
+                                         constant_part, design_grid_values, learned_damage, shrink_support, sign_secret_family,
                                          support_abscissa)
 from arrl_torch.design.stackelberg import play_stackelberg, secret_builder
 
@@ -37,7 +37,7 @@ def design_constant_part(P, name, cam):
     if isinstance(cam, ConstantCamouflage):
         return cam(torch.tensor(0.0, **DT64)).reshape(P.m, P.n)
     tg = P.t_grid(P.substeps_eval)                # the paper's: the basis sin t, cos t
-    vals = torch.stack([cam(t).reshape(P.m, P.n) for t in tg])
+    vals = design_grid_values(cam, tg, (P.m, P.n))
     return constant_part(vals, torch.stack([torch.sin(tg), torch.cos(tg)], -1))
 
 

@@ -151,3 +151,22 @@ def test_policy_keeps_the_bet_and_the_offset():
     E2 = torch.randn(3, 2, 3, generator=g, **DT64)
     ref = torch.stack([E2[2] + d[0], E2.mean(0) + d[1], d[2]])
     assert torch.allclose(pol(E2), ref, rtol=0, atol=1e-15)
+
+
+def test_design_grid_values_match_the_pointwise_design():
+    """The vectorised grid values of a fixed design (used by the sign secrets) equal ``F(t)`` time by time."""
+    from arrl_torch import ScalarCamouflage
+    from arrl_torch.design import ConstantCamouflage, FourierCamouflage
+    from arrl_torch.design.certified import design_grid_values
+    from arrl_torch.signals import FunctionCamouflage, paper_f
+    P = _problem(0)
+    tg = P.t_grid()
+    g = torch.Generator().manual_seed(1)
+    cams = [FourierCamouflage(torch.randn(1, 2, 3, 5, generator=g, **DT64), P.gamma, tg, t0=P.t0,
+                              T_window=P.T_explore, exact=True),
+            ConstantCamouflage(torch.randn(1, 2, 3, generator=g, **DT64), P.gamma, exact=True),
+            ScalarCamouflage(paper_f, torch.randn(2, 3, generator=g, **DT64)),
+            FunctionCamouflage(lambda t: torch.cos(3 * t) * torch.ones(2, 3, **DT64), 2, 3)]
+    for cam in cams:
+        ref = torch.stack([cam(t).reshape(2, 3) for t in tg])
+        assert torch.allclose(design_grid_values(cam, tg, (2, 3)), ref, rtol=1e-13, atol=1e-15), type(cam).__name__

@@ -44,7 +44,8 @@ from .problem import DesignProblem
 
 __all__ = ["SecretCamouflage", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
            "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage", "SUPPORT_GROWTH",
-           "support_abscissa", "abscissa_cap", "shrink_support", "sign_secret_family"]
+           "support_abscissa", "abscissa_cap", "shrink_support", "sign_secret_family",
+           "design_grid_values"]
 
 # A draw-independent attack counts as covert on a draw when its residual energy is within this margin of eps.
 FEASIBLE_RTOL = 1e-9
@@ -162,12 +163,26 @@ class _Fixed:
         return torch.stack([self.fn(t) for t in t_grid])
 
 
+def design_grid_values(cam, t_grid: torch.Tensor, shape: tuple) -> torch.Tensor:
+    """A (fixed, unbatched) design's ``F`` on a grid, ``(T, *shape)``: the families of
+    :mod:`arrl_torch.signals` and ``paper_f`` couplings at once, any other camouflage time by time."""
+    from ..signals.camouflage import ScalarCamouflage, paper_f
+    T = t_grid.shape[0]
+    if isinstance(cam, NormalizedCamouflage) and type(cam).__call__ is NormalizedCamouflage.__call__:
+        v = cam.grid_values(t_grid)
+        return v.expand(*v.shape[:-3], T, *v.shape[-2:]).reshape(T, *shape)
+    if type(cam) is ScalarCamouflage and cam.f is paper_f:
+        return (paper_f(t_grid)[:, None, None] * cam.M).reshape(T, *shape)
+    return torch.stack([cam(t).reshape(shape) for t in t_grid])
+
+
 def sign_secret_family(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor, *, exact: bool = True):
     """``rho -> sign_secret(cam, D, gamma, t_grid, shrink=rho)`` sharing one time part (the design's values on the
     grid are computed once: the support projection, :func:`shrink_support`, builds the secret many times)."""
     if cam is None:
         return lambda rho=1.0: SecretCamouflage(D.new_zeros(1, *D.shape), None, gamma, t_grid[:2], exact=True)
     part = _Fixed(lambda t: cam(t).reshape(D.shape) - D, t_grid)
+    part.values = design_grid_values(cam, t_grid, tuple(D.shape)) - D
 
     def make(rho: float = 1.0) -> SecretCamouflage:
         if not 0.0 <= rho <= 1.0:
