@@ -3,7 +3,7 @@
     python experiments/_stackelberg_compare.py --system consensus --rounds 15 --out results/stackelberg_consensus.json
 
 Writes ``{method: {gap_history, damage_history, stationarity_history, settled, stop_reason, seconds, log}}``; used
-for the comparison in docs/theory.md, section 14 (experiments/camouflage_design.py plays the Stackelberg game only).
+and each method's final parameters to ``OUT.<method>.pt``; used for the comparison in docs/theory.md, section 14 (experiments/camouflage_design.py plays the Stackelberg game only).
 Every method projects the designer on the admissible supports (the abscissa cap of the alternative plants).
 """
 from __future__ import annotations
@@ -51,6 +51,7 @@ def main(argv=None):
                       stationarity_history=r.stationarity_history, settled=r.settled, stop_reason=r.stop_reason,
                       cap=r.cap, seconds=r.seconds, log=r.log)
         print(f"{m}: settled {r.settled} ({r.stop_reason}), {len(r.log) - 1} steps, {r.seconds:.0f} s", flush=True)
+        torch.save(dict(params=r.params, guess=r.guess), pathlib.Path(a.out).with_suffix(f".{m}.pt"))
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(a.out).write_text(json.dumps(out, indent=1))
     return out
