@@ -48,7 +48,8 @@ def main(argv=None):
                              lr=a.lr, br_steps=a.br_steps, attack_dt=a.attack_dt, cap=None if a.no_cap else "default",
                              log=lambda s: print(s, flush=True))
         out[m] = dict(gap_history=r.gap_history, damage_history=r.damage_history,
-                      stationarity_history=r.stationarity_history, settled=r.settled, stop_reason=r.stop_reason,
+                      stationarity_history=r.stationarity_history, stale_gap_history=r.stale_gap_history,
+                      settled=r.settled, stop_reason=r.stop_reason,
                       cap=r.cap, seconds=r.seconds, log=r.log)
         print(f"{m}: settled {r.settled} ({r.stop_reason}), {len(r.log) - 1} steps, {r.seconds:.0f} s", flush=True)
         torch.save(dict(params=r.params, guess=r.guess), pathlib.Path(a.out).with_suffix(f".{m}.pt"))
