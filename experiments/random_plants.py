@@ -503,7 +503,7 @@ def main(argv=None):
                              "cells": len(sweep.grid), "grid_digest": sweep.grid.digest()},
                        sweep={k: res.stats[k] for k in ("backend", "workers", "cells_total", "cells_computed",
                                                         "cells_reused", "failures", "tasks_total", "tasks_run",
-                                                        "startup_s", "elapsed_s")},
+                                                        "startup_s", "driver_tasks", "elapsed_s")},
                        provenance=prov, **summary)
         results["timings"] = {"total_s": time.perf_counter() - t0, "sweep_s": res.stats["elapsed_s"]}
         results["load_average"] = {"start": load_start, "end": list(os.getloadavg())}

@@ -325,14 +325,15 @@ _FRESH_RAY = r"""
 import json, os, sys
 sys.path.insert(0, sys.argv[1])
 import torch
-torch.set_num_threads(1)
+torch.set_num_threads(2)
 from arrl_torch.sweep import RayBackend, SerialBackend, run_sweep
 from test_sweep import lqr_sweep
 serial = run_sweep(lqr_sweep(), sys.argv[2] + "/serial", backend=SerialBackend(threads=1), progress=False)
 backend = RayBackend(workers=2, threads=1)
 res = run_sweep(lqr_sweep(), sys.argv[2] + "/ray", backend=backend, progress=False)
 import ray
-print("RESULT", json.dumps({"same": res.table() == serial.table(), "driver_tasks": backend.driver_tasks_run,
+print("RESULT", json.dumps({"same": res.table() == serial.table(), "driver_tasks": res.stats["driver_tasks"],
+                  "threads_after": torch.get_num_threads(),
                   "tasks": res.stats["tasks_run"], "workers": res.stats["workers"],
                   "pids": sorted({int(r["meta"]["worker"].split(":")[1]) == os.getpid()
                                   for r in res.store.finished().values()})}))
@@ -350,5 +351,6 @@ def test_ray_started_by_the_backend_lets_the_driver_work_and_gives_the_same_tabl
     out = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
     assert out["same"] and out["workers"] == 2
     assert out["tasks"] == len(lqr_sweep().tasks())
-    assert 0 <= out["driver_tasks"] <= out["tasks"]
+    assert 1 <= out["driver_tasks"] <= out["tasks"]          # ray.init takes seconds; these tasks milliseconds
+    assert out["threads_after"] == 2                          # the driver's torch threads are restored
 

@@ -204,8 +204,9 @@ class RayBackend:
     log_to_driver : bool, forward worker output to this terminal (off: it would garble the progress bar)
     driver_tasks : bool, when this backend starts Ray itself, let the driver run the smallest queued tasks
         in a thread while ``ray.init`` runs (default True). They are the same task function with the same
-        threads, so the results do not change; only the seconds of start-up are used. It applies only
-        when the driver's torch threads equal ``threads``.
+        threads (the driver's torch threads are set to ``threads`` while Ray starts and restored after, as
+        :class:`SerialBackend` does for its sweep), so the results do not change; only the seconds of
+        start-up are used.
 
     If Ray is already initialised in this process it is used as is, and left running by :meth:`stop`;
     otherwise the first :meth:`next_done` starts it (so that the driver can work meanwhile) and
@@ -284,6 +285,7 @@ class RayBackend:
                 if helper is not None:
                     helper[1].set()
                     helper[0].join()
+                    self._restore_driver_threads()
                 raise
             if helper is not None:
                 helper[1].set()                      # take no new task; the one in hand is finished
@@ -306,14 +308,21 @@ class RayBackend:
             self._submit_remote(task)
         if helper is not None:
             helper[0].join()
+            self._restore_driver_threads()
+
+    def _restore_driver_threads(self) -> None:
+        import torch
+        if torch.get_num_threads() != self._driver_threads:
+            torch.set_num_threads(self._driver_threads)
 
     def _driver_helper(self):
         """A thread that runs buffered tasks, smallest first (the sweep submits them largest first), until
-        its event is set. Only when the driver's torch threads match the workers', so results are equal."""
+        its event is set, with the workers' torch threads (so results are equal)."""
         import threading
         import torch
-        if torch.get_num_threads() != self.threads:
-            return None
+        self._driver_threads = torch.get_num_threads()
+        if self._driver_threads != self.threads:       # as SerialBackend(threads=...): set for the boot only
+            torch.set_num_threads(self.threads)
         stop = threading.Event()
         cell, cell_batch = self._payload
 

@@ -29,7 +29,8 @@ class SweepResult:
     failures : list of dict, one per cell of the grid that failed after its retries: parameters,
         ``seed``, ``error_type``, ``error_message``, ``attempts``, ``traceback``
     stats : dict, ``backend``, ``workers``, ``cells_total``, ``cells_computed``, ``cells_reused``,
-        ``failures``, ``tasks_total``, ``tasks_run``, ``elapsed_s``, ``startup_s``
+        ``failures``, ``tasks_total``, ``tasks_run``, ``elapsed_s``, ``startup_s``, ``driver_tasks`` (tasks the
+        driver ran while Ray started)
     provenance : dict, see :func:`arrl_torch.sweep.provenance`
     """
 
@@ -213,7 +214,7 @@ def _run(sweep, store, backend, progress, retry_failed, provenance_extra, t_star
     stats = {"backend": backend.name, "workers": desc.get("workers"), "cells_total": len(grid_keys),
              "cells_computed": computed, "cells_reused": reused, "failures": len(failures),
              "tasks_total": len(tasks), "tasks_run": tasks_run, "elapsed_s": elapsed,
-             "startup_s": desc.get("startup_s")}
+             "startup_s": desc.get("startup_s"), "driver_tasks": desc.get("driver_tasks", 0)}
     return SweepResult(sweep=sweep, rows=rows, failures=failures, stats=stats, provenance=prov, store=store)
 
 
