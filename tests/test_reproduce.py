@@ -6,6 +6,7 @@ import pathlib
 import textwrap
 
 import pytest
+import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -72,6 +73,7 @@ def test_failures_reported_and_the_run_goes_on(fake_studies, tmp_path, capsys, m
     assert {k: v for k, v in first.items() if k != "argv"} == {k: v for k, v in second.items() if k != "argv"}
     assert first["dtype"] == "torch.float32" and first["font"] != 31 and first["warned"] == 1
     assert first["name"] == "__main__"
+    assert torch.get_default_dtype() == torch.float32                 # nothing leaks into the caller
     assert first["argv"] == ["--out", str(tmp_path / "res" / "first"), "--threads", "1", "--quick"]
 
 

@@ -161,21 +161,27 @@ def main(argv=None, studies=STUDIES, experiments: pathlib.Path = EXPERIMENTS) ->
             p.error(f"--only: unknown studies {unknown}; expected some of {known}")
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)
+    cwd = os.getcwd()
     os.chdir(ROOT)                            # the scripts run from the checkout, as tools/reproduce.sh runs them
     baseline = None if args.processes else _Baseline()
     names, status = [], []
-    for name, script, extra in studies:
-        if args.only and name not in args.only:
-            continue
-        print(f"== {name}", flush=True)
-        path = experiments / script
-        sargv = study_argv(name, script, extra, args.out, args.threads, args.quick)
-        t0, c0 = time.perf_counter(), _cpu_seconds()
-        rc = run_in_subprocess(path, sargv) if args.processes else run_in_process(path, sargv, baseline)
-        print(f"[{name}: {time.perf_counter() - t0:.1f} s wall, {_cpu_seconds() - c0:.1f} s CPU (user + sys)]",
-              file=sys.stderr, flush=True)
-        names.append(name)
-        status.append(rc)
+    try:
+        for name, script, extra in studies:
+            if args.only and name not in args.only:
+                continue
+            print(f"== {name}", flush=True)
+            path = experiments / script
+            sargv = study_argv(name, script, extra, args.out, args.threads, args.quick)
+            t0, c0 = time.perf_counter(), _cpu_seconds()
+            rc = run_in_subprocess(path, sargv) if args.processes else run_in_process(path, sargv, baseline)
+            print(f"[{name}: {time.perf_counter() - t0:.1f} s wall, {_cpu_seconds() - c0:.1f} s CPU (user + sys)]",
+                  file=sys.stderr, flush=True)
+            names.append(name)
+            status.append(rc)
+    finally:                                  # the caller gets back the state it had (a test session, say)
+        if baseline is not None:
+            baseline.restore()
+        os.chdir(cwd)
     print(f"results written to {args.out} (each folder: results.json, report.md, figures)")
     return summary(names, status)
 
