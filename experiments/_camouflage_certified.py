@@ -130,7 +130,7 @@ def frontier(P, ccfg, mask, seed, log) -> dict:
     out = {}
     gamma0 = P.gamma
     for fam, fc in parts.items():
-        tp = None if fc is None else _Raw(fc, m, n)
+        tp = None if fc is None else RawTimePart(fc, m, n)
         rows = []
         for k in ccfg["frontier"]:
             sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * gamma0, tg, exact=True)
@@ -145,7 +145,9 @@ def frontier(P, ccfg, mask, seed, log) -> dict:
     return out
 
 
-class _Raw:
+class RawTimePart:
+    """The raw values of a family, ``(m, n)`` / ``(T, m, n)``: the shared time part of a SecretCamouflage."""
+
     def __init__(self, fc, m, n):
         self.fc, self.m, self.n = fc, m, n
 

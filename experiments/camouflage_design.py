@@ -41,7 +41,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _camouflage_figures import figures, nonlinear_figure  # noqa: E402
 from _camouflage_report import report  # noqa: E402
 from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noqa: E402
-from _camouflage_certified import cert_config, certified_checks, frontier, run_certified  # noqa: E402
+from _camouflage_certified import RawTimePart, cert_config, certified_checks, frontier, run_certified  # noqa: E402
 from _common import (Progress, add_sweep_arguments, atomic_path, check, importable, make_parser, prepare_out,  # noqa: E402
                      provenance, run, set_threads, write_json)
 from _report import write_report  # noqa: E402
@@ -391,19 +391,6 @@ def _g(v) -> str:
 QUICK_FRONTIER = (0.5, 1.0, 2.0)       # --quick: budgets as multiples of gamma
 
 
-class _TimePart:
-    """The raw values of a family, ``(m, n)`` / ``(T, m, n)``: the shared time part of a SecretCamouflage."""
-
-    def __init__(self, fc, m, n):
-        self.fc, self.m, self.n = fc, m, n
-
-    def raw(self, t):
-        return self.fc.raw(t).reshape(self.m, self.n)
-
-    def raw_grid(self, t_grid):
-        return self.fc.raw_grid(t_grid).reshape(t_grid.shape[0], self.m, self.n)
-
-
 def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict, dict]:
     """The designer's frontier: damage per family against the budget gamma and the exploration energy.
 
@@ -434,7 +421,7 @@ def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict,
              "mlp": MLPCamouflage(mlp_init(m, n, seed=seed + 11), m, n, 1.0, tg, **kwf)}
     out = {}
     for fam, fc in parts.items():
-        tp = None if fc is None else _TimePart(fc, m, n)
+        tp = None if fc is None else RawTimePart(fc, m, n)
         rows = []
         for k in QUICK_FRONTIER:
             sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * P.gamma, tg, exact=True)

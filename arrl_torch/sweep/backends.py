@@ -71,6 +71,23 @@ def run_task(cell: Optional[Callable], cell_batch: Optional[Callable], params, s
             "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
+def _run_here(payload, task: Task, retries: int, driver: bool = False) -> Outcome:
+    """Run ``task`` in this process with ``retries`` re-runs: its Outcome (results, or the last error)."""
+    cell, cell_batch = payload
+    last = None
+    for attempt in range(1, retries + 2):
+        try:
+            out = run_task(cell, cell_batch, task.params, task.seeds)
+        # The sweep's supervisor boundary: any exception of a user's cell is recorded (and retried),
+        # never allowed to stop the other cells. KeyboardInterrupt and SystemExit still propagate.
+        except Exception as exc:  # noqa: BLE001
+            last = _error_record(exc)
+            continue
+        return Outcome(results=out["results"], elapsed_s=out["elapsed_s"], worker=out["worker"], attempts=attempt,
+                       extra={"driver": True} if driver else {})
+    return Outcome(error=last, attempts=retries + 1)
+
+
 def _error_record(exc: BaseException, tb: Optional[str] = None) -> dict:
     t = type(exc)
     return {"type": f"{t.__module__}.{t.__qualname__}" if t.__module__ != "builtins" else t.__qualname__,
@@ -116,19 +133,7 @@ class SerialBackend:
 
     def next_done(self) -> tuple:
         task = self._queue.popleft()
-        cell, cell_batch = self._payload
-        last = None
-        for attempt in range(1, self.retries + 2):
-            try:
-                out = run_task(cell, cell_batch, task.params, task.seeds)
-            # The sweep's supervisor boundary: any exception of a user's cell is recorded (and retried),
-            # never allowed to stop the other cells. KeyboardInterrupt and SystemExit still propagate.
-            except Exception as exc:  # noqa: BLE001
-                last = _error_record(exc)
-                continue
-            return task, Outcome(results=out["results"], elapsed_s=out["elapsed_s"], worker=out["worker"],
-                                 attempts=attempt)
-        return task, Outcome(error=last, attempts=self.retries + 1)
+        return task, _run_here(self._payload, task, self.retries)
 
     def stop(self) -> None:
         self._queue.clear()
@@ -324,7 +329,6 @@ class RayBackend:
         if self._driver_threads != self.threads:       # as SerialBackend(threads=...): set for the boot only
             torch.set_num_threads(self.threads)
         stop = threading.Event()
-        cell, cell_batch = self._payload
 
         def work():
             while not stop.is_set():
@@ -332,20 +336,7 @@ class RayBackend:
                     task = self._buffer.pop()
                 except IndexError:
                     return
-                last = None
-                for attempt in range(1, self.retries + 2):
-                    try:
-                        out = run_task(cell, cell_batch, task.params, task.seeds)
-                    # The same supervisor boundary as SerialBackend.next_done: a cell's exception is recorded.
-                    except Exception as exc:  # noqa: BLE001
-                        last = _error_record(exc)
-                        continue
-                    self._local_done.append((task, Outcome(results=out["results"], elapsed_s=out["elapsed_s"],
-                                                           worker=out["worker"], attempts=attempt,
-                                                           extra={"driver": True})))
-                    break
-                else:
-                    self._local_done.append((task, Outcome(error=last, attempts=self.retries + 1)))
+                self._local_done.append((task, _run_here(self._payload, task, self.retries, driver=True)))
                 self.driver_tasks_run += 1
 
         thread = threading.Thread(target=work, name="arrl-sweep-driver-tasks", daemon=True)
