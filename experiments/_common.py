@@ -291,6 +291,18 @@ def complete_folders(verdict: str | None = None) -> None:
 DETECTORS = (("chi2", ""), ("cusum", "cusum_"), ("setpoint", "setpoint_"))
 
 
+def design_detectors(cl, designer, K, x_expl, cfg: dict, *, window):
+    """The detector Monte Carlo of one design of a grid study (docs/theory.md, section 8): measurement noise
+    ``cfg["noise_level"]`` times each state's RMS over its exploration ``x_expl : (S, n)``, the set-point band
+    from one second before the attack; ``cl`` is the closed-loop record of the attack."""
+    sigma = cfg["noise_level"] * torch.sqrt((x_expl.detach() ** 2).mean(0)).clamp_min(1e-300)
+    return detector_monte_carlo(cl.t, cl.x_attack_free, cl.xbar, designer.A, designer.B, K, dt=cfg["dt"], sigma=sigma,
+                                window=window, setpoint_window=(cfg["T_attack"] - 1.0, window[1]),
+                                T_attack=cfg["T_attack"], false_alarm=cfg["false_alarm"],
+                                n_calibration_runs=cfg["n_calibration_runs"], n_test_runs=cfg["n_test_runs"],
+                                seed=cfg["seed"])
+
+
 def detector_monte_carlo(t, x_attack_free, xbar, A_model, B_model, K, *, dt: float, sigma, window, setpoint_window,
                          T_attack: float, false_alarm: float, n_calibration_runs: int, n_test_runs: int, seed: int):
     """Residual (chi-square, CUSUM) and set-point detectors of one design over noisy Monte Carlo runs

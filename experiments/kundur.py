@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _common import (Progress, check, detector_monte_carlo, make_parser, prepare_out, provenance, rel_fro, run,  # noqa: E402
+from _common import (Progress, check, design_detectors, make_parser, prepare_out, provenance, rel_fro, run,  # noqa: E402
                      set_threads, write_json)
 from _intervals import add_rows, pick, trapezoid_data  # noqa: E402
 from _kundur_figures import figures  # noqa: E402
@@ -291,17 +291,6 @@ def nonlinear_learning(s, cfg, progress):
 
 
 # ----------------------------------------------------------------------------------------------- attack
-def detectors(cl, designer, K, x_expl, cfg, *, window):
-    """The detector Monte Carlo of one design: noise ``noise_level`` x each state's RMS during its exploration,
-    set-point band from one second before the attack."""
-    sigma = cfg["noise_level"] * torch.sqrt((x_expl.detach() ** 2).mean(0)).clamp_min(1e-300)
-    return detector_monte_carlo(cl.t, cl.x_attack_free, cl.xbar, designer.A, designer.B, K, dt=cfg["dt"], sigma=sigma,
-                                window=window, setpoint_window=(cfg["T_attack"] - 1.0, window[1]),
-                                T_attack=cfg["T_attack"], false_alarm=cfg["false_alarm"],
-                                n_calibration_runs=cfg["n_calibration_runs"], n_test_runs=cfg["n_test_runs"],
-                                seed=cfg["seed"])
-
-
 def attack_study(system, A_true, s, cfg, design_runs, progress, label):
     """Covert attack 15-25 s on each design; metrics and detectors. ``design_runs[d]`` has ``data``,
     ``K``, ``x_start``, ``t_start``, ``x_expl``."""
@@ -331,7 +320,7 @@ def attack_study(system, A_true, s, cfg, design_runs, progress, label):
              "max_abs_freq_dev_hz_measured": float(
                  (cl.xbar - cl.x_attack_free)[..., 3:7].abs().max() / (2 * math.pi))}
         progress(f"{label}: {d} design, detectors ({cfg['n_calibration_runs']} + {cfg['n_test_runs']} noisy runs)")
-        det, traces = detectors(cl, designer, dr["K"], dr["x_expl"], cfg, window=(dr["t_start"], cfg["T_end"]))
+        det, traces = design_detectors(cl, designer, dr["K"], dr["x_expl"], cfg, window=(dr["t_start"], cfg["T_end"]))
         r.update(det)
         res[d] = r
         runs[d] = {"cl": cl, "traces": traces}

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _common import (Progress, atomic_path, check, detector_monte_carlo, finish, make_parser, provenance, rel_fro,  # noqa: E402
+from _common import (Progress, atomic_path, check, design_detectors, finish, make_parser, provenance, rel_fro,  # noqa: E402
                      set_threads, to_jsonable, write_json)
 from _intervals import add_rows, pick  # noqa: E402
 from kundur import fit_power_law, scaled_probe  # noqa: E402
@@ -343,17 +343,6 @@ def nonlinear_learning(s, cfg, progress):
 
 
 # ----------------------------------------------------------------------------------------------- attack
-def detectors(cl, designer, K, x_expl, cfg, *, window):
-    """Detector Monte Carlo of one design (docs/theory.md, section 8): measurement noise ``noise_level`` times
-    each state's RMS over its exploration, set-point band from one second before the attack."""
-    sigma = cfg["noise_level"] * torch.sqrt((x_expl.detach() ** 2).mean(0)).clamp_min(1e-300)
-    return detector_monte_carlo(cl.t, cl.x_attack_free, cl.xbar, designer.A, designer.B, K, dt=cfg["dt"], sigma=sigma,
-                                window=window, setpoint_window=(cfg["T_attack"] - 1.0, window[1]),
-                                T_attack=cfg["T_attack"], false_alarm=cfg["false_alarm"],
-                                n_calibration_runs=cfg["n_calibration_runs"], n_test_runs=cfg["n_test_runs"],
-                                seed=cfg["seed"])
-
-
 def attack_study(s, cfg, runs, progress):
     """Covert attack on both designs of the linearised study: eavesdropper LS model, metrics, detectors."""
     w, res, cls, stats = (cfg["T_attack"], cfg["T_end"]), {}, {}, {}
@@ -370,7 +359,7 @@ def attack_study(s, cfg, runs, progress):
              "residual_energy": re, "hidden_energy": he, "residual_to_hidden": re / he if he > 0 else None,
              "max_abs_freq_dev_hz_actual": float(cl.x[..., 9:19].abs().max() / (2 * math.pi))}
         progress(f"(a) attack: {d} design, detectors ({cfg['n_calibration_runs']} + {cfg['n_test_runs']} noisy runs)")
-        det, st = detectors(cl, designer, runs["K"][d], runs["x_expl"][d], cfg, window=(cfg["T_arrl"], w[1]))
+        det, st = design_detectors(cl, designer, runs["K"][d], runs["x_expl"][d], cfg, window=(cfg["T_arrl"], w[1]))
         r.update(det)
         r["attack_free_flagged"] = bool(det["attack_free"]["detected"])
         res[d], cls[d], stats[d] = r, cl, st
