@@ -65,6 +65,13 @@ SHRINK_ITERS = 30
 ASCENT_RTOL = 1e-6
 
 
+def _spectral_norm(G: torch.Tensor) -> torch.Tensor:
+    """``||G||_2`` of ``(..., m, n)`` from the largest eigenvalue of the smaller Gram matrix: ``matrix_norm(ord=2)``
+    up to rounding, a fraction of its cost on the long grids of the secrets (not for differentiation)."""
+    M = G @ G.transpose(-1, -2) if G.shape[-2] <= G.shape[-1] else G.transpose(-1, -2) @ G
+    return torch.linalg.eigvalsh(M)[..., -1].clamp_min(0).sqrt()
+
+
 class SecretCamouflage(NormalizedCamouflage):
     """``N`` equally likely couplings ``F_i(t) = s (C_i + H(t))`` sharing one time-varying part ``H``.
 
@@ -96,7 +103,7 @@ class SecretCamouflage(NormalizedCamouflage):
         self.N, self.m, self.n = constants.shape
         G = self._raw_grid(t_grid)                                            # (N, T, m, n)
         if exact:
-            norm = torch.linalg.matrix_norm(G, ord=2).amax()
+            norm = _spectral_norm(G).amax()
         else:
             norm = smooth_max(smooth_max(schatten_norm(G), dim=-1), dim=-1)
         self.scale = self.gamma / norm.clamp_min(1e-300)
@@ -147,20 +154,27 @@ def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
 
 class _Fixed:
     """A time part given by a function of ``t``; its values on the grid ``t_grid`` (the tensor itself, held) are
-    computed once (the support projection rebuilds the secret many times on that grid)."""
+    computed once (the support projection rebuilds the secret many times on that grid). ``grid_fn(t_grid) ->
+    (T, ...)``, optional: the values on any other grid in one call (the simulation's stage times), instead of
+    ``fn`` time by time."""
 
-    def __init__(self, fn, t_grid: Optional[torch.Tensor] = None):
-        self.fn, self.grid, self.values = fn, t_grid, None
+    def __init__(self, fn, t_grid: Optional[torch.Tensor] = None, grid_fn=None):
+        self.fn, self.grid, self.values, self.grid_fn = fn, t_grid, None, grid_fn
 
     def raw(self, t):
         return self.fn(t)
 
+    def _on(self, t_grid):
+        if self.grid_fn is not None:
+            return self.grid_fn(t_grid)
+        return torch.stack([self.fn(t) for t in t_grid])
+
     def raw_grid(self, t_grid):
         if t_grid is self.grid:
             if self.values is None:
-                self.values = torch.stack([self.fn(t) for t in t_grid])
+                self.values = self._on(t_grid)
             return self.values
-        return torch.stack([self.fn(t) for t in t_grid])
+        return self._on(t_grid)
 
 
 def design_grid_values(cam, t_grid: torch.Tensor, shape: tuple) -> torch.Tensor:
@@ -181,8 +195,9 @@ def sign_secret_family(cam, D: torch.Tensor, gamma: float, t_grid: torch.Tensor,
     grid are computed once: the support projection, :func:`shrink_support`, builds the secret many times)."""
     if cam is None:
         return lambda rho=1.0: SecretCamouflage(D.new_zeros(1, *D.shape), None, gamma, t_grid[:2], exact=True)
-    part = _Fixed(lambda t: cam(t).reshape(D.shape) - D, t_grid)
-    part.values = design_grid_values(cam, t_grid, tuple(D.shape)) - D
+    part = _Fixed(lambda t: cam(t).reshape(D.shape) - D, t_grid,
+                  grid_fn=lambda tg: design_grid_values(cam, tg, tuple(D.shape)) - D)
+    part.values = part.grid_fn(t_grid)
 
     def make(rho: float = 1.0) -> SecretCamouflage:
         if not 0.0 <= rho <= 1.0:
@@ -359,7 +374,8 @@ def _lower_bound(P: DesignProblem, cd, gr) -> torch.Tensor:
 
 def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: Optional[float] = None,
                      attack_dt: Optional[float] = None, init: Optional[torch.Tensor] = None,
-                     apparent: Optional[torch.Tensor] = None, model_free: bool = True) -> CertifiedDamage:
+                     apparent: Optional[torch.Tensor] = None, model_free: bool = True,
+                     model_free_options: Optional[dict] = None) -> CertifiedDamage:
     """The certified attacker's best response to the secret ``E : (N, m, n)`` (docs/theory.md, section 14).
 
     For every apparent plant (default: the ``N`` records the draws produce, ``P.A + B E_i``; or ``apparent :
@@ -368,7 +384,10 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
     best (step ``lr``, default ``0.05 gamma``), keeping the best guess seen. The value is the mean over the
     apparent plants (over the defender's draws): ``best_response``. ``model_free`` (default): ``value`` is the
     model-free bound (14.3) averaged the same way (:func:`model_free_bound` on every hypothesis), the certified
-    number that bounds every attacker whatever its model; otherwise ``value = best_response``. Detached result.
+    number that bounds every attacker whatever its model; otherwise ``value = best_response``.
+    ``model_free_options``: keyword arguments of :func:`model_free_bound` (``steps``, ``iters``; default its
+    defaults). Fewer golden-section ``iters`` give a valid but less tight bound (any multiplier bounds); fewer
+    ``steps`` test for a Riccati escape at fewer times (the flow between them is exact). Detached result.
     """
     _check_secrets(P, E)
     E = E.detach()
@@ -428,7 +447,8 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
     value, mf_per = best_response, None
     if model_free:
         A_j, K_j = _hypotheses(P, E, At)                                      # (a, N, ...)
-        mf = model_free_bound(A_j, P.B, K_j, P.Q, P.eps, T_window=P.T_window, n_harmonics=P.n_harmonics)
+        mf = model_free_bound(A_j, P.B, K_j, P.Q, P.eps, T_window=P.T_window, n_harmonics=P.n_harmonics,
+                              **(model_free_options or {}))
         mf_per = mf.value.mean(-1)                                            # (a,)
         value = float(mf_per.mean())
         if reasons and math.isfinite(value):
@@ -541,22 +561,24 @@ def _riccati_value(Ab: torch.Tensor, Fb: torch.Tensor, CC: torch.Tensor, mu: tor
     FF = (Fb @ Fb.transpose(-1, -2)) / mu[..., None, None]
     Ham = torch.cat([torch.cat([-Ab, -FF], -1), torch.cat([CC.expand_as(Ab), Ab.transpose(-1, -2)], -1)], -2)
     Phi = torch.linalg.matrix_exp(h * Ham)
-    P11, P12, P21, P22 = Phi[..., :d, :d], Phi[..., :d, d:], Phi[..., d:, :d], Phi[..., d:, d:]
+    left, right = Phi[..., :, :d].contiguous(), Phi[..., :, d:].contiguous()     # [P11; P21], [P12; P22]
     P = torch.zeros_like(Ab)
     ok = torch.ones(Ab.shape[:-2], dtype=torch.bool, device=Ab.device)
+    eye = torch.eye(d, dtype=Ab.dtype, device=Ab.device)
+    rows = torch.arange(1, d + 1, dtype=torch.int32, device=Ab.device)
     for _ in range(steps):
-        X = P11 + P12 @ P
-        Y = P21 + P22 @ P
-        sign, _ = torch.linalg.slogdet(X)
-        ok = ok & (sign > 0)
-        Xs = torch.where(ok[..., None, None], X, torch.eye(d, dtype=X.dtype, device=X.device).expand_as(X))
-        Pn = torch.linalg.solve(Xs.transpose(-1, -2), Y.transpose(-1, -2)).transpose(-1, -2)
+        XY = left + right @ P                                        # [X; Y], one product
+        X, Y = XY[..., :d, :], XY[..., d:, :]
+        # one LU of X' gives both the sign of det X (the escape test) and P = Y X^{-1} (X' P' = Y')
+        LU, piv, _ = torch.linalg.lu_factor_ex(X.transpose(-1, -2))
+        dg = LU.diagonal(dim1=-2, dim2=-1)
+        flips = (dg < 0).sum(-1) + (piv != rows).sum(-1)
+        ok = ok & (flips % 2 == 0) & (dg != 0).all(-1)
+        Pn = torch.linalg.lu_solve(LU, piv, Y.transpose(-1, -2)).transpose(-1, -2)
         Pn = 0.5 * (Pn + Pn.transpose(-1, -2))
-        fin = torch.isfinite(Pn).all(-1).all(-1)
-        ok = ok & fin
-        Pn = torch.where(ok[..., None, None], Pn, torch.zeros_like(Pn))
+        ok = ok & torch.isfinite(Pn).flatten(-2).all(-1)
+        Pn = torch.where(ok[..., None, None], Pn, P)                 # a failed element keeps its last value
         tol = 1e-9 * torch.linalg.matrix_norm(Pn).clamp_min(1e-300)
-        eye = torch.eye(d, dtype=Pn.dtype, device=Pn.device)
         ok = ok & (torch.linalg.cholesky_ex(Pn + tol[..., None, None] * eye).info == 0)
         P = torch.where(ok[..., None, None], Pn, P)
     return P, ok
