@@ -21,9 +21,13 @@ DT64 = dict(dtype=torch.float64)
 def cert_config(quick: bool, system: str) -> dict:
     if quick:
         # A smoke run: one designer step, the coarse attack-window step 0.1 s on the consensus network (its loops are
-        # slower than 11 rad/s) for the class numbers and the learned attackers; the model-free bound is grid-free.
+        # slower than 11 rad/s) for the class numbers and the learned attackers; the model-free bound is grid-free,
+        # in --quick with 12 golden-section steps on the multiplier and the escape tested at 50 times (a valid bound,
+        # less tight: its Riccati solves were most of the quick run's CPU at the defaults 36 and 100). The secrets are
+        # normalised, and the learned attackers' explorations run, at the optimiser's 2 RK4 substeps (full run: the
+        # evaluation accuracy; on the grid its 20 substeps made these explorations a third of the remaining time).
         return dict(cert_steps=0, game_rounds=1, br_steps=0, n_secret_pairs=1, attack_dt=0.1 if system == "consensus"
-                    else None, attackers=("ls",), frontier=())
+                    else None, attackers=("ls",), frontier=(), model_free=dict(steps=50, iters=12), substeps=2)
     return dict(cert_steps=10, game_rounds=30, br_steps=5, n_secret_pairs=2, attack_dt=None,
                 attackers=tuple(LEARNED_ATTACKERS), frontier=(0.5, 1.0, 2.0))
 
@@ -43,7 +47,8 @@ def design_constant_part(P, name, cam):
 
 def run_certified(P, cams, ccfg, mask, log) -> dict:
     """``certified``, ``certified_details``, ``learned_damage`` and ``stackelberg`` entries of results.json."""
-    tg = P.t_grid(P.substeps_eval)
+    sub = ccfg.get("substeps") or P.substeps_eval       # the secrets' grid and the learned attackers' explorations
+    tg = P.t_grid(sub)
     secrets, support = {}, {}
     cap = abscissa_cap(P)
     for name in CERT_DESIGNS[:-1]:
@@ -61,18 +66,19 @@ def run_certified(P, cams, ccfg, mask, log) -> dict:
     game = play_stackelberg(P, secret_builder(P, mask), [torch.cat([C, -C]), H], rounds=ccfg["game_rounds"],
                             br_steps=ccfg["br_steps"], attack_dt=ccfg["attack_dt"], tol=GAP_TOL, cap=cap, log=log)
     # the exact normalisation of the final design can move its abscissa: project it again
-    build_eval = secret_builder(P, mask, exact=True, substeps=P.substeps_eval)
+    build_eval = secret_builder(P, mask, exact=True, substeps=sub)
     secrets["stackelberg"], rho, a = shrink_support(P, lambda r: build_eval([game.params[0] * r, *game.params[1:]]),
                                                     cap=cap)
     support["stackelberg"] = dict(cap=cap, shrink=rho, abscissa=a, abscissa_unconstrained=None)
     certified, details, learned = {}, {}, {}
     attackers = {k: LEARNED_ATTACKERS[k] for k in ccfg["attackers"]}
     for name in CERT_DESIGNS:
-        cert = certified_damage(P, secrets[name].secrets, steps=ccfg["cert_steps"], attack_dt=ccfg["attack_dt"])
+        cert = certified_damage(P, secrets[name].secrets, steps=ccfg["cert_steps"], attack_dt=ccfg["attack_dt"],
+                                model_free_options=ccfg.get("model_free"))
         # An unresolved certificate is a finding (its reason in certified_details), not a number.
         certified[name] = cert.value if cert.resolved else None
         details[name] = dict(cert.as_dict(), n_draws=secrets[name].N, support=support[name])
-        ld = learned_damage(P, secrets[name], attackers=attackers, substeps=P.substeps_eval,
+        ld = learned_damage(P, secrets[name], attackers=attackers, substeps=sub,
                             attack_dt=ccfg["attack_dt"])
         learned[name] = {k: (v["damage"] if "damage" in v else None) for k, v in ld.items()}
         details[name]["learned"] = ld
