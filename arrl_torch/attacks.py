@@ -95,6 +95,14 @@ def _grid_steps(a: float, b: float, dt: float, what: str) -> int:
     return int(round(k))
 
 
+def _attack_on(attack, t_grid: torch.Tensor) -> torch.Tensor:
+    """The attack signal at the times ``t_grid : (T,)``, ``(*b, T, m)``: a FourierAttack in one call, any other
+    time by time."""
+    if isinstance(attack, FourierAttack):
+        return attack.on_grid(t_grid)
+    return torch.stack(torch.broadcast_tensors(*[attack(t) for t in t_grid]), -2)
+
+
 def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optional[Union[AttackSignal, FourierAttack]],
                            *, t_start: float, T_end: float, dt: float = 0.01, substeps: int = 2) -> CovertAttackRun:
     """Simulate the feedback phase ``u = -K xbar`` and the covert attack (Lemma 1), differentiably.
@@ -196,7 +204,7 @@ def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optiona
         # y = [x, x~, x_attack_free]: y' = M y + N zeta, M = [[A-BK, BK, 0], [0, A~, 0], [0, 0, A-BK]], N = [B; B~; 0]
         n_post = n_total - n_pre
         tg = t_post[0] + (h / 2) * torch.arange(2 * n_post * substeps + 1, dtype=dtype, device=device)
-        zg = torch.stack(torch.broadcast_tensors(*[attack(t) for t in tg]), -2)
+        zg = _attack_on(attack, tg)
         BK = system.B @ K
         bM = torch.broadcast_shapes(Acl.shape[:-2], BK.shape[:-2], A_tilde.shape[:-2], B_tilde.shape[:-2])
         ex = lambda Z: Z.expand(*bM, *Z.shape[-2:])                  # noqa: E731
@@ -214,7 +222,8 @@ def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optiona
     xt = torch.cat([torch.zeros_like(pre), y_post[..., n:2 * n]], -2)
     x_free = torch.cat([pre, y_post[..., 2 * n:]], -2)
     xbar = x - xt
-    zeta = torch.stack([attack(t).expand(*b, m) for t in t_grid], -2)
+    zeta = _attack_on(attack, t_grid)
+    zeta = zeta.expand(*b, *zeta.shape[-2:])
     Ku = K.unsqueeze(-3)
     return CovertAttackRun(t_grid, x, xt, xbar, -Kx(Ku, xbar), zeta, x_free, -Kx(Ku, x_free), attack.start)
 

@@ -136,6 +136,11 @@ class FourierAttack:
         z = (self._C @ attack_basis(t - self.start, self.T_window, self.n_harmonics).unsqueeze(-1)).squeeze(-1)
         return z if bool(t >= self.start - START_ATOL) else torch.zeros_like(z)
 
+    def on_grid(self, t: torch.Tensor) -> torch.Tensor:
+        """``zeta`` at the times ``t : (T,)`` in one call, ``(*batch, T, m)`` (as calling it time by time)."""
+        z = (self._C.unsqueeze(-3) @ attack_basis(t - self.start, self.T_window, self.n_harmonics).unsqueeze(-1))
+        return torch.where((t >= self.start - START_ATOL)[:, None], z.squeeze(-1), 0.0)
+
     def __repr__(self):
         return (f"FourierAttack(m={self.m}, T_window={self.T_window}, n_harmonics={self.n_harmonics}, "
                 f"start={self.start})")
