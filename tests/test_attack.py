@@ -409,6 +409,22 @@ def test_fourier_attack_energy_is_the_coefficient_norm():
         FourierAttack(c[:-1], 2, T_window=2.0, n_harmonics=3)
 
 
+def test_fourier_attack_on_a_grid_matches_the_explicit_series():
+    """FourierAttack.on_grid: the series sum_l c_il phi_l(t - T_a) written out with numpy, zero before T_a, batched."""
+    c = np.random.default_rng(3).standard_normal((2, 2 * 5))
+    atk = FourierAttack(torch.tensor(c), 2, T_window=2.0, n_harmonics=2, start=1.0)
+    t = np.linspace(0.0, 3.0, 301)
+    tau = t - 1.0
+    w = 2 * math.pi * np.arange(1, 3) / 2.0
+    phi = np.concatenate([np.full((301, 1), 1 / math.sqrt(2.0)),
+                          math.sqrt(2 / 2.0) * np.stack([np.cos(np.outer(tau, w)), np.sin(np.outer(tau, w))],
+                                                        -1).reshape(301, 4)], -1)      # (T, 2K+1)
+    ref = np.einsum("bil,tl->bti", c.reshape(2, 2, 5), phi) * (t >= 1.0 - 1e-12)[None, :, None]
+    z = atk.on_grid(torch.tensor(t))
+    assert z.shape == (2, 301, 2)
+    np.testing.assert_allclose(z.numpy(), ref, rtol=0, atol=1e-14)
+
+
 def test_covert_attack_with_a_fourier_attack_matches_solve_ivp():
     A, B = random_system(3, 2, seed=7)
     K = np.array([[0.5, 0.0, 0.2], [0.1, 0.8, 0.0]])

@@ -202,6 +202,20 @@ def test_model_free_bound_against_an_independent_attack(seed):
     assert float(mf.value) > float(mf.exact)                    # the budget buys damage
 
 
+def test_model_free_bound_with_fewer_search_steps_is_a_looser_bound():
+    """Fewer golden-section steps (certified_damage's model_free_options, the studies' --quick) stop on a larger
+    value of the dual (14.3), still above an explicit covert attack (scipy); the default is within 1 % of it."""
+    P = _problem(1)
+    A, B, Q = P.A, P.B, P.Q
+    K = lqr(A, B, Q, P.R).K
+    kw = dict(T_window=P.T_window, n_harmonics=P.n_harmonics)
+    full = float(model_free_bound(A, B, K, Q, P.eps, **kw).value)
+    coarse = float(model_free_bound(A, B, K, Q, P.eps, iters=8, **kw).value)
+    primal = _primal_attack(A.numpy(), B.numpy(), K.numpy(), Q.numpy(), P.eps, P.T_window, P.n_harmonics)
+    assert primal <= full * (1 + 1e-6) and full <= coarse * (1 + 1e-12)
+    assert coarse <= 1.01 * full
+
+
 def test_unstable_alternative_plant_is_unresolved_with_a_reason():
     """A sign secret whose alternative plant A + 2 B D is violently unstable makes the residual budget fall below
     the rounding of the residual form: the certificate says so instead of returning a number to trust."""
