@@ -22,12 +22,13 @@ def cert_config(quick: bool, system: str) -> dict:
     if quick:
         # A smoke run: one designer step, the coarse attack-window step 0.1 s on the consensus network (its loops are
         # slower than 11 rad/s) for the class numbers and the learned attackers; the model-free bound is grid-free,
-        # in --quick with 12 golden-section steps on the multiplier and the escape tested at 50 times (a valid bound,
-        # less tight: its Riccati solves were most of the quick run's CPU at the defaults 36 and 100). The secrets are
-        # normalised, and the learned attackers' explorations run, at the optimiser's 2 RK4 substeps (full run: the
-        # evaluation accuracy; on the grid its 20 substeps made these explorations a third of the remaining time).
+        # in --quick with 8 golden-section steps on the multiplier and the escape tested at 25 times (a valid bound,
+        # 0.03-0.13 % above the default's on both systems; its Riccati solves were most of the quick run's CPU at the
+        # defaults 36 and 100). The secrets are normalised, and the learned attackers' explorations run, at the
+        # optimiser's 2 RK4 substeps (full run: the evaluation accuracy; on the grid its 20 substeps made these
+        # explorations a third of the remaining time).
         return dict(cert_steps=0, game_rounds=1, br_steps=0, n_secret_pairs=1, attack_dt=0.1 if system == "consensus"
-                    else None, attackers=("ls",), frontier=(), model_free=dict(steps=50, iters=12), substeps=2)
+                    else None, attackers=("ls",), frontier=(), model_free=dict(steps=25, iters=8), substeps=2)
     return dict(cert_steps=10, game_rounds=30, br_steps=5, n_secret_pairs=2, attack_dt=None,
                 attackers=tuple(LEARNED_ATTACKERS), frontier=(0.5, 1.0, 2.0))
 
