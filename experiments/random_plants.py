@@ -10,7 +10,9 @@ a learner that ignores the camouflage record; on every data set also the certain
 (``ce``: least-squares model from the learner's total-input record, then lqr; docs/theory.md, section 13). One cell = one (plant, camouflage, algorithm).
 
 Plants (arrl_torch.systems.random): Gaussian A / sqrt(n) shifted to spectral abscissa -0.5 (stable) or
-+0.3 (unstable), B Gaussian / sqrt(m); Q = I, R = I; reference K* from control.lqr. The plant, probe,
++0.3 (unstable), B Gaussian / sqrt(m); Q = I, R = I; reference K* = R^-1 B' X from scipy's CARE solver
+(scipy.linalg.solve_continuous_are: what control.lqr computes when slycot is absent, bit for bit; calling
+scipy directly spares every worker the import of control, seconds of CPU). The plant, probe,
 initial state and camouflage matrices come from the plant's seed, derived like every cell seed
 (SeedSequence of the hash of (n, m, plant, draw)), so every algorithm and camouflage family sees the
 same plant; the algorithms are deterministic, so the cell's own seed is recorded but not used.
@@ -146,6 +148,14 @@ def _iss_gamma(A_e: np.ndarray, B: np.ndarray) -> float:
     return float(min(paper_gamma(), 0.25 / np.linalg.norm(P @ B, 2)))
 
 
+def _reference_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """K* = R^-1 B' X, X the stabilising solution of the CARE with Q = I, R = I (scipy, independent of arrl_torch)."""
+    import scipy.linalg as sla
+    n, m = B.shape
+    X = sla.solve_continuous_are(A, B, np.eye(n), np.eye(m))
+    return np.linalg.solve(np.eye(m), B.T @ X)
+
+
 def _element(data: IntervalData, j: int) -> IntervalData:
     return IntervalData(**{k: (v[j] if isinstance(v, torch.Tensor) else v) for k, v in vars(data).items()})
 
@@ -182,7 +192,6 @@ def _learn_one(data, K0, algorithm, A, B, K_star) -> dict:
 
 def cell_batch(params: list, seeds: list) -> list:
     """Cells of one (n, m): simulate every distinct (plant, camouflage) once, batched; learn per cell."""
-    import control
     n, m = params[0]["n"], params[0]["m"]
     if any((p["n"], p["m"]) != (n, m) for p in params):
         raise ShapeError(f"cell_batch: cells of one task must share (n, m), got {[(p['n'], p['m']) for p in params]}")
@@ -192,8 +201,7 @@ def cell_batch(params: list, seeds: list) -> list:
         if pk not in plants:
             pseed = cell_seed({"n": n, "m": m, "plant": p["plant"], "draw": p["draw"]})
             A, B, K0, eps = _plant(n, m, p["plant"], pseed)
-            K_star = control.lqr(A, B, np.eye(n), np.eye(m))[0]
-            plants[pk] = dict(seed=pseed, A=A, B=B, K0=K0, eps=eps, K_star=np.asarray(K_star),
+            plants[pk] = dict(seed=pseed, A=A, B=B, K0=K0, eps=eps, K_star=_reference_gain(A, B),
                               gamma=_iss_gamma(A - B @ K0, B))
         tk = (pk, p["camouflage"])
         if tk not in trajs:
@@ -416,7 +424,8 @@ def write_report(run, results, summary):
         "Set-up: see the docstring of `experiments/random_plants.py` (plants, K0 from a 10 % wrong model for "
         "unstable plants, camouflage scaled to half its quadratic-stability bound, L = 2 (n(n+1)/2 + nm) "
         "intervals of 0.1 s, exact RK4 interval integrals). Relative error ||K - K*||_F / ||K*||_F against "
-        "`control.lqr`; a gain is stabilising when max Re eig(A - B K) < 0.", "",
+        "the gain of the stabilising CARE solution (`scipy.linalg.solve_continuous_are`, as `control.lqr`); a "
+        "gain is stabilising when max Re eig(A - B K) < 0.", "",
         "## Gain error per size (learned gains only)", "",
         "| algorithm | n | cells | learned | median error | worst error | stabilising | not converged | "
         "failures by class |", "|---|---|---|---|---|---|---|---|---|"]
