@@ -272,11 +272,33 @@ def check_hurwitz_input(A: torch.Tensor, name: str) -> None:
     check_finite(A, name, core=2)
 
 
+def broadcast_shapes(*shapes) -> torch.Size:
+    """The broadcast of ``shapes`` (ints or sequences of ints) by torch's rules, in plain Python.
+
+    Same result as ``torch.broadcast_shapes``, which imports torch's symbolic-shape machinery (and sympy) on its
+    first call: about 0.6 s of CPU in every fresh process, a sweep worker's included. Raises ShapeError (not
+    RuntimeError) when the shapes do not broadcast.
+    """
+    out: list = []
+    for s in shapes:
+        dims = (int(s),) if isinstance(s, numbers.Integral) else tuple(int(d) for d in s)
+        if len(dims) > len(out):
+            out = [1] * (len(dims) - len(out)) + out
+        for i in range(1, len(dims) + 1):
+            d, o = dims[-i], out[-i]
+            if d < 0 or (o != 1 and d != 1 and d != o):
+                listed = [x if isinstance(x, numbers.Integral) else tuple(x) for x in shapes]
+                raise ShapeError(f"shapes {listed} do not broadcast: size {d} against {o} in dimension {-i}")
+            if o == 1:
+                out[-i] = d
+    return torch.Size(out)
+
+
 def broadcast_batch(shapes: Sequence[torch.Size], names: Sequence[str]) -> torch.Size:
     """Broadcast the batch parts of several shapes, naming the culprits on failure."""
     try:
-        return torch.broadcast_shapes(*shapes)
-    except RuntimeError as exc:
+        return broadcast_shapes(*shapes)
+    except ShapeError as exc:
         listed = ", ".join(f"{nm} batch {tuple(s)}" for nm, s in zip(names, shapes))
         raise ShapeError(f"batch dimensions do not broadcast: {listed}") from exc
 

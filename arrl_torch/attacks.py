@@ -35,6 +35,7 @@ from ._checks import ShapeError, as_tensor, check_finite, check_matrix, check_pl
 from .errors import AttackConfigError, ParameterError
 from .signals.attack import AttackSignal, FourierAttack, attack_basis
 from .simulate import _is_linear, _lti_rk4_samples, odeint_rk4
+from ._checks import broadcast_shapes
 
 __all__ = ["CovertAttackRun", "simulate_covert_attack", "AttackGramians", "attack_gramians", "CovertDamage",
            "covert_damage", "StealthyAttack", "train_stealthy_attack"]
@@ -188,7 +189,7 @@ def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optiona
         dx = system.f(t, x, z - Kx(K, x - xt))
         dxt = (A_tilde @ xt.unsqueeze(-1)).squeeze(-1) + (B_tilde @ z.unsqueeze(-1)).squeeze(-1)
         dxf = free(t, xf)
-        b = torch.broadcast_shapes(dx.shape[:-1], dxt.shape[:-1], dxf.shape[:-1])
+        b = broadcast_shapes(dx.shape[:-1], dxt.shape[:-1], dxf.shape[:-1])
         return torch.cat([dx.expand(*b, n), dxt.expand(*b, n), dxf.expand(*b, n)], -1)
 
     y0 = torch.cat([x_a, torch.zeros_like(x_a), x_a], -1)                                 # x~(T_a) = 0
@@ -198,7 +199,7 @@ def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optiona
         tg = t_post[0] + (h / 2) * torch.arange(2 * n_post * substeps + 1, dtype=dtype, device=device)
         zg = torch.stack(torch.broadcast_tensors(*[attack(t) for t in tg]), -2)
         BK = system.B @ K
-        bM = torch.broadcast_shapes(Acl.shape[:-2], BK.shape[:-2], A_tilde.shape[:-2], B_tilde.shape[:-2])
+        bM = broadcast_shapes(Acl.shape[:-2], BK.shape[:-2], A_tilde.shape[:-2], B_tilde.shape[:-2])
         ex = lambda Z: Z.expand(*bM, *Z.shape[-2:])                  # noqa: E731
         Z = torch.zeros(*bM, n, n, dtype=dtype, device=device)
         M = torch.cat([torch.cat([ex(Acl), ex(BK), Z], -1), torch.cat([Z, ex(A_tilde), Z], -1),
@@ -207,7 +208,7 @@ def simulate_covert_attack(system, x_start, K, A_tilde, B_tilde, attack: Optiona
         y_post = _lti_rk4_samples(M, y0, n_post, substeps, h, N, zg)
     else:
         y_post = odeint_rk4(attacked, y0, t_post, substeps=substeps)
-    b = torch.broadcast_shapes(seg_pre.shape[:-2], y_post.shape[:-2])
+    b = broadcast_shapes(seg_pre.shape[:-2], y_post.shape[:-2])
     pre = seg_pre.expand(*b, *seg_pre.shape[-2:])[..., :-1, :]
     y_post = y_post.expand(*b, *y_post.shape[-2:])
     x = torch.cat([pre, y_post[..., :n]], -2)
@@ -266,7 +267,7 @@ def attack_gramians(A, B, K, A_tilde, B_tilde, Q, *, T_window: float = 5.0, n_ha
     steps = int(round(T_window / dt))
     tau = dt * torch.arange(steps + 1, dtype=A.dtype, device=A.device)
     q = 2 * n_harmonics + 1
-    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2], A_tilde.shape[:-2], B_tilde.shape[:-2])
+    batch = broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2], A_tilde.shape[:-2], B_tilde.shape[:-2])
     ex = lambda Z: Z.expand(*batch, *Z.shape[-2:])                  # noqa: E731
     top = torch.cat([ex(A - B @ K), ex(B @ K)], -1)
     bot = torch.cat([ex(torch.zeros_like(A_tilde)), ex(A_tilde)], -1)

@@ -41,6 +41,7 @@ from ._checks import (RankConditionError, ShapeError, as_tensor, broadcast_batch
 from .data import IntervalData
 from .errors import ParameterError
 from .simulate import StageRecord
+from ._checks import broadcast_shapes
 
 __all__ = ["IdentifiedModel", "MODEL_KINDS", "identify_ls", "worst_case_model", "AwareIdentifier"]
 
@@ -192,7 +193,7 @@ def worst_case_model(A, B, camouflage: Optional[Callable] = None, *, eps_sc: flo
     eps_sc = check_scalar(eps_sc, "eps_sc")
     t0 = check_scalar(t0, "t0")
     broadcast_batch([A.shape[:-2], B.shape[:-2]], ["A", "B"])
-    zero = A.new_zeros(torch.broadcast_shapes(A.shape[:-2], B.shape[:-2]))
+    zero = A.new_zeros(broadcast_shapes(A.shape[:-2], B.shape[:-2]))
     if camouflage is None:
         return IdentifiedModel(A, B, zero, "exact")
     F0 = camouflage(torch.tensor(float(t0), dtype=A.dtype, device=A.device))

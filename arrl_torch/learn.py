@@ -45,6 +45,7 @@ from ._checks import (RankConditionError, ShapeError, StabilityError, as_matrix,
 from .data import IntervalData
 from .linalg import _full_index, sym_pairs, sym_to_full, sym_weights, vec
 from .errors import AccuracyWarning, ConditioningError, ConditioningWarning, ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["LearnResult", "learn", "model_stability", "learn_alg1", "learn_alg2", "learn_arrl", "learn_unfactored", "ALGORITHMS"]
 
@@ -170,7 +171,7 @@ class _Factored:
             self.householder = None
         self.D = D.detach()
         if batch is not None:
-            RD = RD.expand(*torch.broadcast_shapes(RD.shape[:-2], batch), d, d)
+            RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
         batch = RD.shape[:-2]
         # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block.
@@ -548,7 +549,7 @@ def model_stability(data: IntervalData, K0: torch.Tensor, *, safety: float = 10.
     v = data.Iu if data.Ipsi is None else data.Iu + data.Ipsi
     Z = torch.cat([data.Ix, v], -1).detach()
     Y = data.dx.detach()
-    batch = torch.broadcast_shapes(Z.shape[:-2], K0.shape[:-2])
+    batch = broadcast_shapes(Z.shape[:-2], K0.shape[:-2])
     K0 = K0.detach().expand(*batch, m, n)
     if data.L < n + m:
         nan = torch.full(batch, float("nan"), dtype=Z.dtype, device=Z.device)
@@ -615,7 +616,7 @@ def _perturbed_error(data: IntervalData, R, Q, K, algorithm, eta, batch, rank_rt
             full[k] = None
             continue
         core = z.shape[len(data.batch_shape):]
-        full[k] = z.expand(*torch.broadcast_shapes(data.batch_shape, batch), *core)
+        full[k] = z.expand(*broadcast_shapes(data.batch_shape, batch), *core)
     dpert = IntervalData(pert(full["dxx"]), pert(full["Ixx"]), pert(full["Ixu"]), pert(full["Ixpsi"]), data.dx,
                          data.Ix, data.Iu, data.Ipsi, data.T)
     fac = _Factored(dpert, R.detach(), algorithm, batch, rank_rtol)
@@ -701,8 +702,8 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         raise ParameterError(f"rank_rtol: expected a float in (0, 1), got {rank_rtol!r}")
     n, m = data.n, data.m
     try:
-        batch = torch.broadcast_shapes(data.batch_shape, Q.shape[:-2], R.shape[:-2], K0.shape[:-2])
-    except RuntimeError as exc:
+        batch = broadcast_shapes(data.batch_shape, Q.shape[:-2], R.shape[:-2], K0.shape[:-2])
+    except ShapeError as exc:
         raise ShapeError(f"batch dimensions do not broadcast: data {tuple(data.batch_shape)}, Q "
                          f"{tuple(Q.shape[:-2])}, R {tuple(R.shape[:-2])}, K0 {tuple(K0.shape[:-2])}") from exc
     fac = _Factored(data, R, algorithm, batch, rank_rtol)

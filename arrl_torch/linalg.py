@@ -23,6 +23,7 @@ from ._checks import (ConvergenceError, StabilityError, _batch_indices, as_tenso
                       check_finite, check_hurwitz_input, check_matrix, check_square, check_weights,
                       broadcast_batch)
 from .errors import ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["vec", "unvec", "sym_pairs", "sym_quad", "sym_weights", "sym_to_full", "full_to_sym", "lyap_cost",
            "lyap", "care", "lqr", "kleinman", "LQRSolution", "CARESolution", "is_hurwitz"]
@@ -132,7 +133,7 @@ def lyap_cost(A: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
 def _lyap_solve(A: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     # A'X + XA + Q = 0 without validation (internal callers pass checked tensors).
     n = A.shape[-1]
-    batch = torch.broadcast_shapes(A.shape[:-2], Q.shape[:-2])
+    batch = broadcast_shapes(A.shape[:-2], Q.shape[:-2])
     L = _lyap_operator(A).expand(*batch, n * n, n * n)
     rhs = -Q.expand(*batch, n, n).reshape(*batch, n * n, 1)
     X = torch.linalg.solve(L, rhs).reshape(*batch, n, n)

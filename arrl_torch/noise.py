@@ -64,6 +64,7 @@ from ._checks import ShapeError, as_tensor, check_count, check_finite, check_sca
 from .linalg import sym_quad
 from .simulate import Trajectory
 from .errors import ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["white_process_noise", "measure", "noise_scale", "head", "INTEGRAL_MODELS"]
 
@@ -253,7 +254,7 @@ def measure(traj: Trajectory, *, sigma_rel: float = 0.0, sigma=None, input_sigma
         Ipsi = integ(traj.Ipsi, psiy, psi)
     out = Trajectory(t=traj.t, x=y, u=uy, psi=psiy, Ixx=Ixx, Ixu=Ixu, Ixpsi=Ixpsi, Ix=Ix, Iu=Iu, Ipsi=Ipsi)
     # broadcast everything to a common batch (u, psi may lack the draws dim when noise-free)
-    batch = torch.broadcast_shapes(y.shape[:-2], Ixx.shape[:-2], uy.shape[:-2])
+    batch = broadcast_shapes(y.shape[:-2], Ixx.shape[:-2], uy.shape[:-2])
     for name in ("x", "u", "psi", "Ixx", "Ix", "Iu", "Ipsi"):
         z = getattr(out, name)
         if z is not None:

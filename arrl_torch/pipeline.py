@@ -27,6 +27,7 @@ from .identify import IdentifiedModel, identify_ls, worst_case_model
 from .learn import LearnResult, learn
 from .signals.attack import AttackSignal, FourierAttack
 from .simulate import Trajectory, simulate
+from ._checks import broadcast_shapes
 
 __all__ = ["ATTACKER_MODELS", "ExploreOptions", "LearnOptions", "EavesdropOptions", "AttackOptions", "Timeline",
            "run_timeline"]
@@ -130,7 +131,7 @@ class Timeline:
         return torch.cat([self.exploration.t, self.closed_loop.t[1:]])
 
     def _join(self, expl: torch.Tensor, cl: torch.Tensor) -> torch.Tensor:
-        b = torch.broadcast_shapes(expl.shape[:-2], cl.shape[:-2])
+        b = broadcast_shapes(expl.shape[:-2], cl.shape[:-2])
         return torch.cat([expl.expand(*b, *expl.shape[-2:]), cl[..., 1:, :].expand(*b, cl.shape[-2] - 1,
                                                                                      cl.shape[-1])], -2)
 

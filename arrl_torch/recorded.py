@@ -93,6 +93,7 @@ from .errors import AccuracyWarning, NonFiniteError, ParameterError, ShapeError
 from .learn import ALGORITHMS, LearnResult, learn
 from .linalg import sym_quad, sym_to_full
 from .simulate import Trajectory
+from ._checks import broadcast_shapes
 
 __all__ = ["QUADRATURES", "INPUT_HOLDS", "check_times", "interval_boundaries", "quadrature_order",
            "recorded_trajectory", "recorded_data", "RecordedData", "recorded_data_versions", "KErrorEstimate",
@@ -179,8 +180,8 @@ def _signals(t, x, u, psi):
             check_finite(z, nm)
     shapes = [x.shape[:-2], u.shape[:-2]] + ([psi.shape[:-2]] if psi is not None else [])
     try:
-        batch = torch.broadcast_shapes(*shapes)
-    except RuntimeError as exc:
+        batch = broadcast_shapes(*shapes)
+    except ShapeError as exc:
         raise ShapeError(f"x, u, psi: batch dimensions {[tuple(s) for s in shapes]} do not broadcast") from exc
     x = x.expand(*batch, *x.shape[-2:])
     u = u.expand(*batch, *u.shape[-2:])

@@ -68,6 +68,7 @@ from .learn import LearnResult, learn
 from .linalg import sym_pairs, sym_quad
 from .simulate import Trajectory
 from .errors import ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["STRUCTURES", "product_rule_mask", "integral_regression", "denoise", "learn_robust"]
 
@@ -132,7 +133,7 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
     per = torch.cat([traj.Ixx, Ixv.flatten(-2)], -1)                                # (*b, S, p + nm)
     C = torch.cat([torch.zeros_like(per[..., :1, :]), per.cumsum(-2)], -2)          # (*b, S+1, p + nm)
     z = sym_quad(traj.x)                                                            # (*b, S+1, p)
-    batch = torch.broadcast_shapes(C.shape[:-2], z.shape[:-2])
+    batch = broadcast_shapes(C.shape[:-2], z.shape[:-2])
     C = C.expand(*batch, *C.shape[-2:])
     z = z.expand(*batch, *z.shape[-2:])
     t = (traj.t - traj.t[0]).to(C)

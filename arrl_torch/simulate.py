@@ -42,6 +42,7 @@ from .linalg import sym_pairs
 from .signals import check_iss
 from .signals.grid import on_grid as _on_grid
 from .errors import NonFiniteError, ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["Trajectory", "StageRecord", "simulate", "odeint_rk4", "rk4_step", "stage_times"]
 
@@ -417,7 +418,7 @@ class _SampleBlocks:
             if col[0] is None:
                 cols.append(None)
                 continue
-            b = torch.broadcast_shapes(*[c.shape[:d] for c in col])
+            b = broadcast_shapes(*[c.shape[:d] for c in col])
             cols.append(torch.cat([c.expand(*b, *c.shape[d:]) for c in col], d))
         return cols
 
@@ -492,13 +493,13 @@ def _simulate_stages(system, x0, K, probe, camouflage, process_noise, t0: float,
         X_parts.append(x)
         if not keep:
             continue
-        batch = torch.broadcast_shapes(*[v.shape[:-1] for v in ys + us + (psis if F is not None else [])])
+        batch = broadcast_shapes(*[v.shape[:-1] for v in ys + us + (psis if F is not None else [])])
         st = lambda vals, d: torch.stack([v.expand(*batch, d) for v in vals], -2).reshape(  # noqa: E731
             *batch, 1, substeps, 4, d)
         y, u = st(ys, n), st(us, m)
         psi = None if F is None else st(psis, m)
         sink.keep(y, u, psi, W)
-    batch = torch.broadcast_shapes(*[v.shape[:-1] for v in X_parts])
+    batch = broadcast_shapes(*[v.shape[:-1] for v in X_parts])
     X = torch.stack([v.expand(*batch, n) for v in X_parts], -2)
     return X, sink.rec, sink.blocks
 
@@ -573,7 +574,7 @@ def _affine_rk4_maps(M0, Mh, M1, b0, bh, b1, h: float):
     K3 = Mh @ P3
     P4 = eye + h * K3
     K4 = M1 @ P4
-    shape = torch.broadcast_shapes(M0.shape, Mh.shape, M1.shape)
+    shape = broadcast_shapes(M0.shape, Mh.shape, M1.shape)
     Phi = eye + (h / 6) * (M0 + 2 * K2 + 2 * K3 + K4)
     P = torch.stack(torch.broadcast_tensors(eye.expand(shape), P2, P3, P4), -3)
     if b0 is None:
@@ -640,7 +641,7 @@ def _simulate_linear(system, x0, K, probe, camouflage, process_noise, t0: float,
     w = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
     W = w.repeat(substeps)                                            # (sub*4,)
     # block size from the working memory of one sample (maps, stage arguments, probe sines)
-    nb = lambda *shapes: max(1, math.prod(torch.broadcast_shapes(*shapes)))  # noqa: E731
+    nb = lambda *shapes: max(1, math.prod(broadcast_shapes(*shapes)))  # noqa: E731
     cam0 = None if camouflage is None else camouflage(torch.as_tensor(t0, dtype=dtype, device=device))
     bM = nb(A.shape[:-2], B.shape[:-2], () if K is None else K.shape[:-2], () if cam0 is None else cam0.shape[:-2])
     bb = nb(x0.shape[:-1], B.shape[:-2], getattr(probe, "batch_shape", ()),
@@ -700,7 +701,7 @@ def _simulate_linear(system, x0, K, probe, camouflage, process_noise, t0: float,
         if u is None:
             u = torch.zeros(m, dtype=dtype, device=device)
         psi = None if F is None else _mv(F[..., gi, :, :], y)
-        batch = torch.broadcast_shapes(y.shape[:-4], u.shape[:-4] if u.dim() > 4 else (),
+        batch = broadcast_shapes(y.shape[:-4], u.shape[:-4] if u.dim() > 4 else (),
                                        psi.shape[:-4] if psi is not None else ())
         y = y.expand(*batch, L, substeps, 4, n)
         u = u.expand(*batch, L, substeps, 4, m)
@@ -708,7 +709,7 @@ def _simulate_linear(system, x0, K, probe, camouflage, process_noise, t0: float,
             psi = psi.expand(*batch, L, substeps, 4, m)
         sink.keep(y, u, psi, W)
     X_parts.append(x.unsqueeze(-2))
-    batch = torch.broadcast_shapes(*[v.shape[:-2] for v in X_parts])
+    batch = broadcast_shapes(*[v.shape[:-2] for v in X_parts])
     X = torch.cat([v.expand(*batch, *v.shape[-2:]) for v in X_parts], -2)
     return X, sink.rec, sink.blocks
 
@@ -731,8 +732,8 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
     Psi = None
     if camouflage is not None:
         Psi = (_on_grid(camouflage, t_grid, 2) @ X.unsqueeze(-1)).squeeze(-1)
-        batch = torch.broadcast_shapes(batch, Psi.shape[:-2])
-    batch = torch.broadcast_shapes(batch, U.shape[:-2] if U.dim() > 1 else ())
+        batch = broadcast_shapes(batch, Psi.shape[:-2])
+    batch = broadcast_shapes(batch, U.shape[:-2] if U.dim() > 1 else ())
     traj = Trajectory(t=t_grid, x=X.expand(*batch, n_samples + 1, n), u=U.expand(*batch, n_samples + 1, m),
                       psi=None if Psi is None else Psi.expand(*batch, n_samples + 1, m),
                       rel_error=(omega * h) ** 4 / 2880 + 1e-15 * math.sqrt(n_samples * substeps))
@@ -890,7 +891,7 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
     noise = None if process_noise is None else process_noise.expand(*batch, S * sub, n).reshape(Bt, S * sub, n)
     sines = u0_all = None
     if type(probe) is SumOfSines:
-        shape = torch.broadcast_shapes(probe.amplitude.shape, probe.freq.shape, probe.phase.shape)[-2:]
+        shape = broadcast_shapes(probe.amplitude.shape, probe.freq.shape, probe.phase.shape)[-2:]
         amp, freq, phase = (v.expand(*batch, *shape).reshape(Bt, *shape)
                             for v in (probe.amplitude, probe.freq, probe.phase))
         sines = _SineTiles(amp, freq, phase, h / 2, 2 * L * sub + 1, _SINE_TABLE)
@@ -1164,7 +1165,7 @@ def _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt,
         shapes.append(probe(t_grid[0]).shape[:-1])
     if process_noise is not None:
         shapes.append(process_noise.shape[:-2])
-    batch = torch.broadcast_shapes(*shapes)
+    batch = broadcast_shapes(*shapes)
     flat = batch if batch else (1,)
     res = _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0, dt, n_samples, substeps, integrals,
                           record_stages, flat)

@@ -41,6 +41,7 @@ from .learn import LearnResult, learn
 from .linalg import full_to_sym, sym_to_full, sym_weights
 from .simulate import rk4_step
 from .errors import ParameterError
+from ._checks import broadcast_shapes
 
 __all__ = ["DataOperator", "data_operator", "certify_stabilizing", "learn_value_iteration",
            "learn_from_scratch", "ValueIterationResult"]
@@ -78,7 +79,7 @@ class DataOperator:
     def lyapunov_matrix(self, K: torch.Tensor) -> torch.Tensor:
         """Matrix ``(*b, p, p)`` of ``P -> (A-BK)'P + P(A-BK)`` on ``vecs(P)``."""
         n, p = self.n, self.Gamma_H.shape[-1]
-        batch = torch.broadcast_shapes(self.Gamma_H.shape[:-2], K.shape[:-2])
+        batch = broadcast_shapes(self.Gamma_H.shape[:-2], K.shape[:-2])
         # (A-BK)'E + E(A-BK) = H(E) - K'B'E - EBK; column k = vecs of that for E_k.
         GH = self.Gamma_H.expand(*batch, p, p)
         GB = self.Gamma_B.expand(*batch, *self.Gamma_B.shape[-2:])

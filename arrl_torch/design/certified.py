@@ -41,6 +41,7 @@ from ..errors import InfeasibleDesignError, ParameterError, ShapeError
 from ..linalg import lqr
 from ..signals import Camouflage, NormalizedCamouflage, schatten_norm, smooth_max
 from .problem import DesignProblem
+from .._checks import broadcast_shapes
 
 __all__ = ["SecretCamouflage", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
            "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage", "SUPPORT_GROWTH",
@@ -608,7 +609,7 @@ def model_free_bound(A: torch.Tensor, B: torch.Tensor, K: torch.Tensor, Q: torch
         raise ParameterError(f"eps: expected a positive residual-energy budget, got {eps}")
     A, B, K = A.detach(), B.detach(), K.detach()
     n, m = B.shape[-2:]
-    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2])
+    batch = broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2])
     A, B, K = A.expand(*batch, n, n), B.expand(*batch, n, m), K.expand(*batch, m, n)
     S, L = _oscillator(m, T_window, n_harmonics, A)
     nw = S.shape[0]

@@ -14,6 +14,7 @@ import torch
 
 from .._checks import ShapeError, as_tensor, check_finite
 from ..errors import AttackConfigError
+from .._checks import broadcast_shapes
 
 __all__ = ["ATTACK_KINDS", "AttackSignal", "FourierAttack", "attack_basis"]
 
@@ -57,8 +58,8 @@ class AttackSignal:
         self.amplitude = as_tensor(amplitude, "amplitude", dtype=dtype, device=device)
         check_finite(self.amplitude, "amplitude")
         try:
-            torch.broadcast_shapes(self.amplitude.shape, (m,))
-        except RuntimeError as exc:
+            broadcast_shapes(self.amplitude.shape, (m,))
+        except ShapeError as exc:
             raise ShapeError(f"amplitude: expected a shape broadcastable to (*batch, {m}), got "
                              f"{tuple(self.amplitude.shape)}") from exc
         g = torch.Generator().manual_seed(seed)

@@ -10,6 +10,7 @@ from .._checks import ISSBoundError, as_tensor
 from ..errors import ParameterError
 from .camouflage import NormalizedCamouflage, ScalarCamouflage, paper_f
 from .probes import SumOfSines
+from .._checks import broadcast_shapes
 
 __all__ = ["on_grid", "camouflage_sup_norm", "check_iss"]
 
@@ -20,7 +21,7 @@ def on_grid(sig, t: torch.Tensor, core: int) -> torch.Tensor:
     Known families are evaluated in one vectorised call; any other callable is called once per time."""
     if type(sig) is SumOfSines:
         # in chunks of times: the (*b, T, m, k) sine arguments of a large batch would not fit otherwise
-        per_time = max(1, math.prod(torch.broadcast_shapes(sig.amplitude.shape, sig.freq.shape, sig.phase.shape)))
+        per_time = max(1, math.prod(broadcast_shapes(sig.amplitude.shape, sig.freq.shape, sig.phase.shape)))
         chunk = max(1, 2 ** 21 // per_time)
 
         def part(tc):

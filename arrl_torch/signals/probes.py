@@ -8,6 +8,7 @@ import torch
 
 from .._checks import ShapeError, as_tensor, check_finite
 from ..errors import ParameterError
+from .._checks import broadcast_shapes
 
 __all__ = ["SumOfSines"]
 
@@ -33,8 +34,8 @@ class SumOfSines:
                 raise ShapeError(f"{nm}: expected shape (*batch, m, k), got {tuple(x.shape)}")
             check_finite(x, nm)
         try:
-            shape = torch.broadcast_shapes(self.amplitude.shape, self.freq.shape, self.phase.shape)
-        except RuntimeError as exc:
+            shape = broadcast_shapes(self.amplitude.shape, self.freq.shape, self.phase.shape)
+        except ShapeError as exc:
             raise ShapeError(f"amplitude {tuple(self.amplitude.shape)}, freq {tuple(self.freq.shape)} and phase "
                              f"{tuple(self.phase.shape)} do not broadcast") from exc
         self.batch_shape, self.m, self.k = shape[:-2], shape[-2], shape[-1]

@@ -42,6 +42,7 @@ import torch
 from ..errors import CaseDataError, ParameterError, ShapeError
 from .._checks import check_scalar
 from .powerflow import PowerFlowResult, load_case, machine_params_system_base, power_flow
+from .._checks import broadcast_shapes
 
 __all__ = ["FluxDecayGrid", "ReducedGridPlant", "ReducedLinearModel", "state_names"]
 
@@ -344,7 +345,7 @@ class FluxDecayGrid:
         u = p["Vref"] - Vt if v is None else p["Vref"] + v - Vt
         d_Efd = (-Efd + p["KA"] * u) / p["TA"]
         if v is not None and v.shape[:-1] != x.shape[:-1]:
-            shape = torch.broadcast_shapes(x.shape[:-1], v.shape[:-1]) + (N,)
+            shape = broadcast_shapes(x.shape[:-1], v.shape[:-1]) + (N,)
             omega, d_omega, d_Eq = omega.expand(shape), d_omega.expand(shape), d_Eq.expand(shape)
         return torch.cat([omega, d_omega, d_Eq, d_Efd], dim=-1)
 

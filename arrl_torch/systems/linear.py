@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from .._checks import ShapeError, as_tensor, check_finite, check_matrix, check_square
+from .._checks import broadcast_shapes
 
 __all__ = ["LinearSystem"]
 
@@ -26,8 +27,8 @@ class LinearSystem:
         check_finite(A, "A")
         check_finite(B, "B")
         try:
-            self.batch_shape = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2])
-        except RuntimeError as exc:
+            self.batch_shape = broadcast_shapes(A.shape[:-2], B.shape[:-2])
+        except ShapeError as exc:
             raise ShapeError(f"A batch {tuple(A.shape[:-2])} and B batch {tuple(B.shape[:-2])} do not broadcast") from exc
         self.A, self.B = A, B
         self.n, self.m = n, B.shape[-1]
