@@ -39,6 +39,10 @@ the column "error" (empty string when the algorithm returned a gain).
 Writes DIR/table.jsonl (one row per cell: parameters, seed, results), DIR/results.json, DIR/report.md,
 DIR/error_vs_size.png, DIR/error_vs_cond.png, DIR/time_vs_n.png and the resumable store DIR/sweep/
 (re-running with the same DIR computes only missing cells).
+
+With --backend ray on a local instance (no --address, no RAY_ADDRESS) the script starts Ray before its
+imports of torch, the package and matplotlib, which run meanwhile in a thread (experiments/_ray_early.py);
+results.json records the seconds under timings.early_ray. The table does not depend on the backend.
 """
 from __future__ import annotations
 
@@ -51,10 +55,18 @@ import sys
 import time
 from collections import Counter, defaultdict
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+if __name__ == "__main__":
+    # --backend ray on a local instance: Ray starts while this thread's imports below run in another thread
+    from _ray_early import boot_local_ray
+    EARLY_RAY = boot_local_ray(sys.argv[1:], ("numpy", "torch", "scipy.linalg", "arrl_torch", "_common", "_plots",
+                                              "arrl_torch.sweep", "arrl_torch.systems.random"))
+else:
+    EARLY_RAY = None
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
 from _common import pyplot  # noqa: E402
 from _plots import PNG_OPTIONS  # noqa: E402
 
@@ -62,7 +74,7 @@ from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSyste
                         interval_data, learn, learn_certainty_equivalent, lqr, paper_gamma, simulate)
 from arrl_torch.signals import paper_f  # noqa: E402
 from arrl_torch.learn import RANK_RTOL  # noqa: E402
-from arrl_torch.sweep import (Grid, RunFolder, Sweep, cell_seed, make_backend, run_sweep,  # noqa: E402
+from arrl_torch.sweep import (Grid, RayBackend, RunFolder, Sweep, cell_seed, make_backend, run_sweep,  # noqa: E402
                               write_table)
 from arrl_torch.systems.random import random_stable_matrices, random_unstable_matrices  # noqa: E402
 
@@ -495,7 +507,10 @@ def main(argv=None):
     load_start = list(os.getloadavg())
     command = ["python", "experiments/random_plants.py"] + (list(argv) if argv is not None else sys.argv[1:])
     sweep = make_sweep(args.quick, args.seed, args.plants_per_task, args.large)
-    backend = make_backend(args.backend, workers=args.workers, address=args.address, threads=args.threads)
+    if EARLY_RAY is not None and args.backend == "ray":      # started before the imports; stopped after the sweep
+        backend = RayBackend(workers=args.workers, threads=args.threads, shutdown=True)
+    else:
+        backend = make_backend(args.backend, workers=args.workers, address=args.address, threads=args.threads)
     with RunFolder(args.out, command=command, spec=sweep.describe(), threads=args.threads, keep=("sweep",)) as run:
         res = run_sweep(sweep, run.path / "sweep", backend=backend, progress=not args.no_progress)
         run.file("sweep")
@@ -514,7 +529,8 @@ def main(argv=None):
                                                         "cells_reused", "failures", "tasks_total", "tasks_run",
                                                         "startup_s", "driver_tasks", "elapsed_s")},
                        provenance=prov, **summary)
-        results["timings"] = {"total_s": time.perf_counter() - t0, "sweep_s": res.stats["elapsed_s"]}
+        results["timings"] = {"total_s": time.perf_counter() - t0, "sweep_s": res.stats["elapsed_s"],
+                              "early_ray": EARLY_RAY}
         results["load_average"] = {"start": load_start, "end": list(os.getloadavg())}
         rows = res.rows
         for name, fig in (("error_vs_size.png", plot_error_vs_size(rows, None)),

@@ -110,3 +110,17 @@ def test_experiment_folder_complete_only_when_the_study_returns(tmp_path):
     st = folder_status(out)
     assert st["state"] == "complete" and st["marker"]["acceptance"] == "PASS"
     assert "results.json" in json.loads((out / "COMPLETE").read_text())["files"]
+
+
+def test_early_ray_only_for_a_local_ray_backend(monkeypatch):
+    from _ray_early import boot_local_ray, wants_local_ray
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert wants_local_ray(["--out", "x", "--backend", "ray", "--workers", "2"])
+    assert wants_local_ray(["--backend=ray"])
+    assert not wants_local_ray(["--out", "x"])                                   # serial by default
+    assert not wants_local_ray(["--backend", "serial"])
+    assert not wants_local_ray(["--backend", "ray", "--address", "host:6379"])   # a cluster: nothing to start
+    assert not wants_local_ray(["--backend", "ray", "--help"])
+    assert boot_local_ray(["--backend", "serial"], ["json"]) is None             # returns at once, starts nothing
+    monkeypatch.setenv("RAY_ADDRESS", "auto")
+    assert not wants_local_ray(["--backend", "ray"])

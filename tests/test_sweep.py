@@ -354,3 +354,44 @@ def test_ray_started_by_the_backend_lets_the_driver_work_and_gives_the_same_tabl
     assert 1 <= out["driver_tasks"] <= out["tasks"]          # ray.init takes seconds; these tasks milliseconds
     assert out["threads_after"] == 2                          # the driver's torch threads are restored
 
+
+
+_EARLY_RAY = r"""
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
+sys.path.insert(0, sys.argv[3])
+from _ray_early import boot_local_ray
+early = boot_local_ray(["--backend", "ray", "--workers", "2"], ["torch", "arrl_torch.sweep", "test_sweep"])
+import ray
+from arrl_torch.sweep import RayBackend, SerialBackend, run_sweep
+from arrl_torch.sweep.backends import _join_shutdown
+from test_sweep import lqr_sweep
+started = ray.is_initialized()
+serial = run_sweep(lqr_sweep(), sys.argv[2] + "/serial", backend=SerialBackend(threads=1), progress=False)
+res = run_sweep(lqr_sweep(), sys.argv[2] + "/ray", backend=RayBackend(threads=1, shutdown=True), progress=False)
+_join_shutdown()
+print("RESULT", json.dumps({"started": started, "same": res.table() == serial.table(),
+                            "workers": res.stats["workers"], "driver_tasks": res.stats["driver_tasks"],
+                            "stopped": not ray.is_initialized(), "early": sorted(early)}))
+"""
+
+
+def test_ray_started_before_the_imports_is_used_and_stopped_with_shutdown_true(tmp_path):
+    """experiments/_ray_early.py starts Ray while the imports run; RayBackend(shutdown=True) uses that instance
+    (same table as serial) and stops it when the sweep ends."""
+    pytest.importorskip("ray")
+    experiments = pathlib.Path(__file__).resolve().parents[1] / "experiments"
+    proc = subprocess.run([sys.executable, "-c", _EARLY_RAY, str(pathlib.Path(__file__).parent), str(tmp_path),
+                           str(experiments)], capture_output=True, text=True, timeout=300,
+                          env={**{k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
+    assert out["started"] and out["same"] and out["workers"] == 2
+    assert out["driver_tasks"] == 0                      # Ray was up before the sweep: nothing to bridge
+    assert out["stopped"]
+    assert out["early"] == ["imports_s", "ray_init_s", "total_s"]
+
+
+def test_ray_backend_shutdown_argument_is_checked():
+    with pytest.raises(ParameterError):
+        RayBackend(shutdown="yes")

@@ -213,9 +213,13 @@ class RayBackend:
         :class:`SerialBackend` does for its sweep), so the results do not change; only the seconds of
         start-up are used.
 
-    If Ray is already initialised in this process it is used as is, and left running by :meth:`stop`;
-    otherwise the first :meth:`next_done` starts it (so that the driver can work meanwhile) and
-    :meth:`stop` shuts it down in a background thread: the caller goes on (writing figures, say) while Ray
+    shutdown : bool, optional, whether :meth:`stop` shuts Ray down (in a background thread). Default: only a
+        Ray that this backend started. True also stops a local instance the caller started before (a script
+        that starts Ray first and imports torch meanwhile, see ``experiments/_ray_early.py``).
+
+    If Ray is already initialised in this process it is used as is, and left running by :meth:`stop` (unless
+    ``shutdown=True``); otherwise the first :meth:`next_done` starts it (so that the driver can work meanwhile)
+    and :meth:`stop` shuts it down in a background thread: the caller goes on (writing figures, say) while Ray
     stops, and the next start, or the interpreter's exit, waits for it.
     """
 
@@ -223,7 +227,7 @@ class RayBackend:
 
     def __init__(self, *, address: Optional[str] = None, workers: Optional[int] = None, threads: int = 1,
                  retries: int = 2, init_kwargs: Optional[dict] = None, log_to_driver: bool = False,
-                 driver_tasks: bool = True):
+                 driver_tasks: bool = True, shutdown: Optional[bool] = None):
         if workers is not None and (not isinstance(workers, int) or workers < 1):
             raise ParameterError(f"workers: expected an integer >= 1 or None, got {workers!r}")
         if not isinstance(threads, int) or threads < 1:
@@ -235,6 +239,9 @@ class RayBackend:
         self.init_kwargs = dict(init_kwargs or {})
         self.log_to_driver = log_to_driver
         self.driver_tasks = bool(driver_tasks)
+        if shutdown not in (None, True, False):
+            raise ParameterError(f"shutdown: expected None, True or False, got {shutdown!r}")
+        self.shutdown = shutdown
         self.workers: Optional[int] = workers
         self._owns = False
         self._refs: dict = {}
@@ -382,7 +389,8 @@ class RayBackend:
         self._refs.clear()
         self._buffer.clear()
         self._local_done.clear()
-        if self._owns and ray.is_initialized():
+        stop_ray = self._owns if self.shutdown is None else self.shutdown
+        if stop_ray and ray.is_initialized():
             _shutdown_in_background()
         self._owns = False
         self._booted = False
