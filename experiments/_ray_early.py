@@ -9,7 +9,10 @@ loaded. Pass ``shutdown=True`` to :class:`arrl_torch.sweep.RayBackend` so that i
 when the sweep ends, as it stops an instance it started itself.
 
 The ``ray.init`` arguments are those :class:`arrl_torch.sweep.RayBackend` uses for a local instance
-(``--workers`` CPUs, default all cores; no dashboard; worker output not forwarded).
+(``--workers`` CPUs, default all cores; no dashboard; worker output not forwarded). As soon as Ray is up,
+one warm-up task per CPU imports ``worker_modules`` in the workers, which otherwise import them at their
+first task: the workers' imports then overlap with the rest of the driver's. ``--no-early-ray`` turns all
+of this off (the backend then starts Ray itself, as with any other script).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ def wants_local_ray(argv: Sequence[str]) -> bool:
     """Whether ``argv`` asks for a sweep on a local Ray instance: ``--backend ray`` and no cluster address
     (``--address`` or ``RAY_ADDRESS``); False for ``--help``."""
     argv = list(argv)
-    if "-h" in argv or "--help" in argv:
+    if "-h" in argv or "--help" in argv or "--no-early-ray" in argv:
         return False
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--backend")
@@ -41,12 +44,16 @@ def _workers(argv: Sequence[str]) -> Optional[int]:
     return args.workers
 
 
-def boot_local_ray(argv: Sequence[str], modules: Sequence[str]) -> Optional[dict]:
+_WARM_UP: list = []        # the warm-up tasks' references (kept so that nothing is collected early)
+
+
+def boot_local_ray(argv: Sequence[str], modules: Sequence[str],
+                   worker_modules: Sequence[str] = ()) -> Optional[dict]:
     """With ``argv`` asking for a local Ray instance (:func:`wants_local_ray`): import ``modules`` in a thread
-    while this thread runs ``ray.init``; return ``{"ray_init_s", "imports_s", "total_s"}`` (wall seconds of
-    ``ray.init``, of the imports in their thread, and until both are done). Otherwise, or without Ray
-    installed, do nothing and return None (the script then goes its usual way, and reports a missing Ray
-    through the backend).
+    while this thread runs ``ray.init``, then start one task per CPU importing ``worker_modules`` in the
+    workers; return ``{"ray_init_s", "imports_s", "total_s"}`` (wall seconds of ``ray.init``, of the imports
+    in their thread, and until both are done). Otherwise, or without Ray installed, do nothing and return
+    None (the script then goes its usual way, and reports a missing Ray through the backend).
 
     An import that fails in the thread is left to fail again, with its usual traceback, at the script's own
     ``import`` statement.
@@ -77,5 +84,19 @@ def boot_local_ray(argv: Sequence[str], modules: Sequence[str]) -> Optional[dict
     ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False,
              configure_logging=False)
     t1 = time.perf_counter()
+    if worker_modules:
+        names = list(worker_modules)
+
+        def warm_up():                              # defined here: pickled by value, needs no import path
+            import importlib as lib
+            for name in names:
+                try:
+                    lib.import_module(name)
+                except ImportError:
+                    return False                    # the real task reports it
+            return True
+
+        remote = ray.remote(warm_up).options(num_cpus=1, max_retries=0)
+        _WARM_UP.extend(remote.remote() for _ in range(workers or os.cpu_count() or 1))
     thread.join()
     return {"ray_init_s": t1 - t0, "imports_s": done.get("imports_s"), "total_s": time.perf_counter() - t0}

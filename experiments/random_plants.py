@@ -1,7 +1,7 @@
 """Random plants: accuracy, conditioning, iterations and time of Algorithm 1, Algorithm 2 and the reduced ARRL.
 
     python experiments/random_plants.py --out DIR [--quick] [--backend serial|ray] [--workers N]
-        [--address ADDR] [--threads T] [--seed S] [--plants-per-task K]
+        [--address ADDR] [--threads T] [--seed S] [--plants-per-task K] [--no-early-ray]
 
 Grid: n in (2, 4, 8, 16, 32), m in {1, n/4, n/2, n}; stable and unstable plants; camouflage none, the
 paper's family (F(t) = f(t) [I_m 0]) or a generic full one (F(t) = sin(1.3 t) G1 + cos(2.9 t) G2);
@@ -42,7 +42,8 @@ DIR/error_vs_size.png, DIR/error_vs_cond.png, DIR/time_vs_n.png and the resumabl
 
 With --backend ray on a local instance (no --address, no RAY_ADDRESS) the script starts Ray before its
 imports of torch, the package and matplotlib, which run meanwhile in a thread (experiments/_ray_early.py);
-results.json records the seconds under timings.early_ray. The table does not depend on the backend.
+results.json records the seconds under timings.early_ray; --no-early-ray starts Ray later, from the
+backend, as the other scripts do. The table does not depend on the backend.
 """
 from __future__ import annotations
 
@@ -60,7 +61,8 @@ if __name__ == "__main__":
     # --backend ray on a local instance: Ray starts while this thread's imports below run in another thread
     from _ray_early import boot_local_ray
     EARLY_RAY = boot_local_ray(sys.argv[1:], ("numpy", "torch", "scipy.linalg", "arrl_torch", "_common", "_plots",
-                                              "arrl_torch.sweep", "arrl_torch.systems.random"))
+                                              "arrl_torch.sweep", "arrl_torch.systems.random"),
+                               worker_modules=("arrl_torch.sweep.backends", "scipy.linalg"))
 else:
     EARLY_RAY = None
 
@@ -498,6 +500,9 @@ def parse_args(argv=None):
     p.add_argument("--large", action="store_true",
                    help="also m = 16 and m = 32 at n = 32 (adds about an hour of CPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-early-ray", action="store_true",
+                   help="with --backend ray on a local instance: start Ray from the backend, after the imports "
+                        "(default: before them, the imports running meanwhile)")
     return p.parse_args(argv)
 
 

@@ -121,6 +121,7 @@ def test_early_ray_only_for_a_local_ray_backend(monkeypatch):
     assert not wants_local_ray(["--backend", "serial"])
     assert not wants_local_ray(["--backend", "ray", "--address", "host:6379"])   # a cluster: nothing to start
     assert not wants_local_ray(["--backend", "ray", "--help"])
+    assert not wants_local_ray(["--backend", "ray", "--no-early-ray"])
     assert boot_local_ray(["--backend", "serial"], ["json"]) is None             # returns at once, starts nothing
     monkeypatch.setenv("RAY_ADDRESS", "auto")
     assert not wants_local_ray(["--backend", "ray"])
