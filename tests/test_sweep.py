@@ -361,18 +361,22 @@ import json, os, sys
 sys.path.insert(0, sys.argv[1])
 sys.path.insert(0, sys.argv[3])
 from _ray_early import boot_local_ray
-early = boot_local_ray(["--backend", "ray", "--workers", "2"], ["torch", "arrl_torch.sweep", "test_sweep"])
+early = boot_local_ray(["--backend", "ray", "--workers", "2"], ["torch", "arrl_torch.sweep", "test_sweep"],
+                       ["arrl_torch.sweep.backends"])
 import ray
 from arrl_torch.sweep import RayBackend, SerialBackend, run_sweep
 from arrl_torch.sweep.backends import _join_shutdown
 from test_sweep import lqr_sweep
 started = ray.is_initialized()
+from _ray_early import _WARM_UP
+ray_warmed = ray.get(_WARM_UP)
 serial = run_sweep(lqr_sweep(), sys.argv[2] + "/serial", backend=SerialBackend(threads=1), progress=False)
 res = run_sweep(lqr_sweep(), sys.argv[2] + "/ray", backend=RayBackend(threads=1, shutdown=True), progress=False)
 _join_shutdown()
 print("RESULT", json.dumps({"started": started, "same": res.table() == serial.table(),
                             "workers": res.stats["workers"], "driver_tasks": res.stats["driver_tasks"],
-                            "stopped": not ray.is_initialized(), "early": sorted(early)}))
+                            "stopped": not ray.is_initialized(), "early": sorted(early),
+                            "warmed": ray_warmed}))
 """
 
 
@@ -390,6 +394,7 @@ def test_ray_started_before_the_imports_is_used_and_stopped_with_shutdown_true(t
     assert out["driver_tasks"] == 0                      # Ray was up before the sweep: nothing to bridge
     assert out["stopped"]
     assert out["early"] == ["imports_s", "ray_init_s", "total_s"]
+    assert out["warmed"] == [True, True]                 # one warm-up per CPU, each imported the package
 
 
 def test_ray_backend_shutdown_argument_is_checked():
