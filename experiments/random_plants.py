@@ -1,7 +1,7 @@
 """Random plants: accuracy, conditioning, iterations and time of Algorithm 1, Algorithm 2 and the reduced ARRL.
 
     python experiments/random_plants.py --out DIR [--quick] [--backend serial|ray] [--workers N]
-        [--address ADDR] [--threads T] [--seed S] [--plants-per-task K]
+        [--address ADDR] [--threads T] [--seed S] [--plants-per-task K] [--no-early-ray]
 
 Grid: n in (2, 4, 8, 16, 32), m in {1, n/4, n/2, n}; stable and unstable plants; camouflage none, the
 paper's family (F(t) = f(t) [I_m 0]) or a generic full one (F(t) = sin(1.3 t) G1 + cos(2.9 t) G2);
@@ -10,7 +10,9 @@ a learner that ignores the camouflage record; on every data set also the certain
 (``ce``: least-squares model from the learner's total-input record, then lqr; docs/theory.md, section 13). One cell = one (plant, camouflage, algorithm).
 
 Plants (arrl_torch.systems.random): Gaussian A / sqrt(n) shifted to spectral abscissa -0.5 (stable) or
-+0.3 (unstable), B Gaussian / sqrt(m); Q = I, R = I; reference K* from control.lqr. The plant, probe,
++0.3 (unstable), B Gaussian / sqrt(m); Q = I, R = I; reference K* = R^-1 B' X from scipy's CARE solver
+(scipy.linalg.solve_continuous_are: what control.lqr computes when slycot is absent, bit for bit; calling
+scipy directly spares every worker the import of control, seconds of CPU). The plant, probe,
 initial state and camouflage matrices come from the plant's seed, derived like every cell seed
 (SeedSequence of the hash of (n, m, plant, draw)), so every algorithm and camouflage family sees the
 same plant; the algorithms are deterministic, so the cell's own seed is recorded but not used.
@@ -37,6 +39,11 @@ the column "error" (empty string when the algorithm returned a gain).
 Writes DIR/table.jsonl (one row per cell: parameters, seed, results), DIR/results.json, DIR/report.md,
 DIR/error_vs_size.png, DIR/error_vs_cond.png, DIR/time_vs_n.png and the resumable store DIR/sweep/
 (re-running with the same DIR computes only missing cells).
+
+With --backend ray on a local instance (no --address, no RAY_ADDRESS) the script starts Ray before its
+imports of torch, the package and matplotlib, which run meanwhile in a thread (experiments/_ray_early.py);
+results.json records the seconds under timings.early_ray; --no-early-ray starts Ray later, from the
+backend, as the other scripts do. The table does not depend on the backend.
 """
 from __future__ import annotations
 
@@ -49,10 +56,19 @@ import sys
 import time
 from collections import Counter, defaultdict
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+if __name__ == "__main__":
+    # --backend ray on a local instance: Ray starts while this thread's imports below run in another thread
+    from _ray_early import boot_local_ray
+    EARLY_RAY = boot_local_ray(sys.argv[1:], ("numpy", "torch", "scipy.linalg", "arrl_torch", "_common", "_plots",
+                                              "arrl_torch.sweep", "arrl_torch.systems.random"),
+                               worker_modules=("arrl_torch.sweep.backends", "scipy.linalg"))
+else:
+    EARLY_RAY = None
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
 from _common import pyplot  # noqa: E402
 from _plots import PNG_OPTIONS  # noqa: E402
 
@@ -60,7 +76,7 @@ from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSyste
                         interval_data, learn, learn_certainty_equivalent, lqr, paper_gamma, simulate)
 from arrl_torch.signals import paper_f  # noqa: E402
 from arrl_torch.learn import RANK_RTOL  # noqa: E402
-from arrl_torch.sweep import (Grid, RunFolder, Sweep, cell_seed, make_backend, run_sweep,  # noqa: E402
+from arrl_torch.sweep import (Grid, RayBackend, RunFolder, Sweep, cell_seed, make_backend, run_sweep,  # noqa: E402
                               write_table)
 from arrl_torch.systems.random import random_stable_matrices, random_unstable_matrices  # noqa: E402
 
@@ -146,6 +162,14 @@ def _iss_gamma(A_e: np.ndarray, B: np.ndarray) -> float:
     return float(min(paper_gamma(), 0.25 / np.linalg.norm(P @ B, 2)))
 
 
+def _reference_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """K* = R^-1 B' X, X the stabilising solution of the CARE with Q = I, R = I (scipy, independent of arrl_torch)."""
+    import scipy.linalg as sla
+    n, m = B.shape
+    X = sla.solve_continuous_are(A, B, np.eye(n), np.eye(m))
+    return np.linalg.solve(np.eye(m), B.T @ X)
+
+
 def _element(data: IntervalData, j: int) -> IntervalData:
     return IntervalData(**{k: (v[j] if isinstance(v, torch.Tensor) else v) for k, v in vars(data).items()})
 
@@ -182,7 +206,6 @@ def _learn_one(data, K0, algorithm, A, B, K_star) -> dict:
 
 def cell_batch(params: list, seeds: list) -> list:
     """Cells of one (n, m): simulate every distinct (plant, camouflage) once, batched; learn per cell."""
-    import control
     n, m = params[0]["n"], params[0]["m"]
     if any((p["n"], p["m"]) != (n, m) for p in params):
         raise ShapeError(f"cell_batch: cells of one task must share (n, m), got {[(p['n'], p['m']) for p in params]}")
@@ -192,8 +215,7 @@ def cell_batch(params: list, seeds: list) -> list:
         if pk not in plants:
             pseed = cell_seed({"n": n, "m": m, "plant": p["plant"], "draw": p["draw"]})
             A, B, K0, eps = _plant(n, m, p["plant"], pseed)
-            K_star = control.lqr(A, B, np.eye(n), np.eye(m))[0]
-            plants[pk] = dict(seed=pseed, A=A, B=B, K0=K0, eps=eps, K_star=np.asarray(K_star),
+            plants[pk] = dict(seed=pseed, A=A, B=B, K0=K0, eps=eps, K_star=_reference_gain(A, B),
                               gamma=_iss_gamma(A - B @ K0, B))
         tk = (pk, p["camouflage"])
         if tk not in trajs:
@@ -416,7 +438,8 @@ def write_report(run, results, summary):
         "Set-up: see the docstring of `experiments/random_plants.py` (plants, K0 from a 10 % wrong model for "
         "unstable plants, camouflage scaled to half its quadratic-stability bound, L = 2 (n(n+1)/2 + nm) "
         "intervals of 0.1 s, exact RK4 interval integrals). Relative error ||K - K*||_F / ||K*||_F against "
-        "`control.lqr`; a gain is stabilising when max Re eig(A - B K) < 0.", "",
+        "the gain of the stabilising CARE solution (`scipy.linalg.solve_continuous_are`, as `control.lqr`); a "
+        "gain is stabilising when max Re eig(A - B K) < 0.", "",
         "## Gain error per size (learned gains only)", "",
         "| algorithm | n | cells | learned | median error | worst error | stabilising | not converged | "
         "failures by class |", "|---|---|---|---|---|---|---|---|---|"]
@@ -477,6 +500,9 @@ def parse_args(argv=None):
     p.add_argument("--large", action="store_true",
                    help="also m = 16 and m = 32 at n = 32 (adds about an hour of CPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-early-ray", action="store_true",
+                   help="with --backend ray on a local instance: start Ray from the backend, after the imports "
+                        "(default: before them, the imports running meanwhile)")
     return p.parse_args(argv)
 
 
@@ -486,7 +512,10 @@ def main(argv=None):
     load_start = list(os.getloadavg())
     command = ["python", "experiments/random_plants.py"] + (list(argv) if argv is not None else sys.argv[1:])
     sweep = make_sweep(args.quick, args.seed, args.plants_per_task, args.large)
-    backend = make_backend(args.backend, workers=args.workers, address=args.address, threads=args.threads)
+    if EARLY_RAY is not None and args.backend == "ray":      # started before the imports; stopped after the sweep
+        backend = RayBackend(workers=args.workers, threads=args.threads, shutdown=True)
+    else:
+        backend = make_backend(args.backend, workers=args.workers, address=args.address, threads=args.threads)
     with RunFolder(args.out, command=command, spec=sweep.describe(), threads=args.threads, keep=("sweep",)) as run:
         res = run_sweep(sweep, run.path / "sweep", backend=backend, progress=not args.no_progress)
         run.file("sweep")
@@ -505,7 +534,8 @@ def main(argv=None):
                                                         "cells_reused", "failures", "tasks_total", "tasks_run",
                                                         "startup_s", "driver_tasks", "elapsed_s")},
                        provenance=prov, **summary)
-        results["timings"] = {"total_s": time.perf_counter() - t0, "sweep_s": res.stats["elapsed_s"]}
+        results["timings"] = {"total_s": time.perf_counter() - t0, "sweep_s": res.stats["elapsed_s"],
+                              "early_ray": EARLY_RAY}
         results["load_average"] = {"start": load_start, "end": list(os.getloadavg())}
         rows = res.rows
         for name, fig in (("error_vs_size.png", plot_error_vs_size(rows, None)),
