@@ -16,6 +16,7 @@ GAP_TOL = 0.01             # the game has settled when its exploitability gap is
 # number (RK4 Gramians on the attack grid) by the residual budget's worth of damage, far more than this slack.
 LEARNED_RTOL = 1e-6
 DT64 = dict(dtype=torch.float64)
+STACKELBERG_DRAW = 0       # the Stackelberg secret's draw that run_certified hands back as its camouflage
 
 
 def cert_config(quick: bool, system: str) -> dict:
@@ -42,7 +43,10 @@ def design_constant_part(P, name, cam):
 
 
 def run_certified(P, cams, ccfg, mask, log) -> dict:
-    """``certified``, ``certified_details``, ``learned_damage`` and ``stackelberg`` entries of results.json."""
+    """``certified``, ``certified_details``, ``learned_damage`` and ``stackelberg`` entries of results.json, and
+    the Stackelberg design itself: ``stackelberg_secret`` (the :class:`SecretCamouflage`, every draw) and
+    ``stackelberg_camouflage`` (its draw ``STACKELBERG_DRAW``, a camouflage ``F(t) -> (m, n)`` like the other
+    designs)."""
     tg = P.t_grid(P.substeps_eval)
     secrets, support = {}, {}
     cap = abscissa_cap(P)
@@ -84,7 +88,10 @@ def run_certified(P, cams, ccfg, mask, log) -> dict:
                  stop_reason=game.stop_reason, stationarity_history=game.stationarity_history,
                  stale_gap_history=game.stale_gap_history, cap=game.cap,
                  log=game.log, seconds=game.seconds)
-    return dict(certified=certified, certified_details=details, learned_damage=learned, stackelberg=stack)
+    # The designed camouflage itself, for the studies that run it on another plant (the nonlinear grid): the
+    # secret's first draw, F_0(t) = s (C_0 + H(t)) (every draw is within gamma; the defender runs one of them).
+    return dict(certified=certified, certified_details=details, learned_damage=learned, stackelberg=stack,
+                stackelberg_secret=secrets["stackelberg"], stackelberg_camouflage=secrets["stackelberg"].draw(STACKELBERG_DRAW))
 
 
 def certified_checks(P, c: dict) -> tuple[dict, dict]:

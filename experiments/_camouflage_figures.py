@@ -11,6 +11,8 @@ from _plots import DIMENSIONLESS, Figures, integer_axis, positive, thin_stride, 
 DESIGNS = ("none", "paper", "constant", "random_fourier", "optimized_id", "optimized_game")
 STYLE = {"paper": ("C0", "-", "o"), "constant": ("C1", "--", "s"), "random_fourier": ("C2", "-.", "^"),
          "optimized_id": ("C3", ":", "D"), "optimized_game": ("C4", (0, (5, 1, 1, 1)), "v")}
+# the nonlinear grid's figure also shows the Stackelberg design (a separate table: STYLE's size spaces markers)
+NONLINEAR_STYLE = {**STYLE, "none": ("k", "-", None), "stackelberg": ("C5", (0, (3, 1)), "P")}
 MARKERS = ("o", "s", "^", "D", "v", "<", ">", "p", "h")
 DAMAGE = r"covert damage $d(\varepsilon)$" + "\n" + r"($\int x^\top Q x\,dt$ per unit attack energy)"
 ID_ERROR = r"LS identification error $\|\tilde A - A\|_F / \|A\|_F$ " + DIMENSIONLESS
@@ -227,7 +229,7 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
     if att:
         t = att["t"].numpy()
         for j, d in enumerate(att["names"]):
-            c, ls, mk = STYLE.get(d, ("k", "-", None))
+            c, ls, mk = NONLINEAR_STYLE.get(d, ("k", "-", None))
             ax[2].semilogy(t, positive(att["residual_energy"][j]), color=c, ls=ls, label=d)
         ax[2].axhline(att["threshold"], color="k", ls="--", lw=0.8,
                       label=rf"threshold $\varepsilon E_a$ = {att['threshold']:.3g}")
@@ -247,7 +249,7 @@ def nonlinear_figure(out_dir, P, nonlin: dict, objs: dict) -> dict:
         a.set_xticks(xs)
         a.set_xticklabels(names, rotation=30, ha="right")
         a.set_xlabel("design")
-    figs.save(fig, "nonlinear.png", "the designs on the nonlinear Kundur grid: the reduced ARRL's gain error (antithetic "
+    figs.save(fig, "nonlinear.png", "the designs (with the Stackelberg secret's first draw) on the nonlinear Kundur grid: the reduced ARRL's gain error (antithetic "
               "pair and one exploration), the LS eavesdropper's error from the nonlinear record against the "
               "linearised study's, the residual energy of each eavesdropper's covert attack run on the nonlinear "
               "grid against the detector threshold, and the ISS ratio on the nonlinear trajectories")

@@ -272,9 +272,10 @@ def _nonlinear_section(P, payload) -> list:
             f"false-alarm probability {s['false_alarm']:g} per run)" if s["n_noise_runs"] else
             " (no noise study in this configuration)")
          + ". ISS: `ratio` is max ||psi(t)|| / (gamma ||z(t)||) over every RK4 stage of both runs (the bound holds "
-           "when <= 1; margin = 1 - ratio). The designs are the study's six (`none` the reference); the Stackelberg "
-           "secret distribution is not among them (its draws are built inside the certified study and not returned "
-           "to this one).", "",
+           "when <= 1; margin = 1 - ratio). The designs are the study's six (`none` the reference) and `stackelberg`, the "
+           "first draw of the Stackelberg game's secret (the certified study's design, the draw the defender would "
+           "run); its linear-study eavesdropper error is that of its own exploration of the linearised grid "
+           "(the linear study's table does not assess it).", "",
          "| design | K err (pair) | K err (single) | eavesdropper err (pair / single / linear study) | attack detected "
          "| detection time (s) | residual energy | damage on the grid / predicted by its model | P(detect) | "
          "false alarm | ISS ratio | ISS margin |",
@@ -283,7 +284,7 @@ def _nonlinear_section(P, payload) -> list:
         ke = _num(r["reduced_arrl_K_error"]) if r["reduced_arrl_failure"] is None else "failed"
         ks = _num(r["reduced_arrl_K_error_single"]) if r["reduced_arrl_failure_single"] is None else "failed"
         L.append(f"| {d} | {ke} | {ks} | {r['eavesdropper_error']:.4g} / {_num(r['eavesdropper_error_single'])} / "
-                 f"{lin[d]['attacker_id_error_ls']:.4g} | {yes_no(r['attack_detected']) if r['attack_detected'] is not None else 'n/a'} | "
+                 f"{_num(lin.get(d, {}).get('attacker_id_error_ls'))} | {yes_no(r['attack_detected']) if r['attack_detected'] is not None else 'n/a'} | "
                  f"{_fmt(r['detection_time_s'], '.3g')} | {_num(r.get('residual_energy'))} | "
                  f"{_num(r.get('attack_damage'))} / {_num(r.get('attack_damage_predicted'))} | "
                  f"{_num(r.get('detection_probability'))} | {_num(r.get('false_alarm_rate'))} | {r['iss_ratio']:.4f} | "

@@ -57,6 +57,8 @@ from arrl_torch.signals import paper_f  # noqa: E402
 from arrl_torch.systems import consensus_design_problem, kundur_design_problem  # noqa: E402
 
 DESIGNS = ("none", "paper", "constant", "random_fourier", "optimized_id", "optimized_game")
+# On the nonlinear grid also the Stackelberg design of the certified study (the first draw of its secret).
+NONLINEAR_DESIGNS = DESIGNS + ("stackelberg",)
 ISS_RTOL = 1e-9            # ISS check tolerance: the exact normalisation hits gamma up to rounding
 ARRL_TOL = 1e-6            # acceptance level of the learner's exactness
 REQUIRED = ("iss_respected", "arrl_exact")     # the acceptance checks; the other entries are findings
@@ -340,7 +342,10 @@ def nonlinear_config(quick: bool) -> dict:
 
 def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict, dict]:
     """The designs on the nonlinear Kundur grid (``results.json`` key ``nonlinear``); ``({}, {})`` on the
-    consensus network (it has no nonlinear model). Returns ``(entry, figure objects)``."""
+    consensus network (it has no nonlinear model). ``cams`` holds every name of ``NONLINEAR_DESIGNS`` (the
+    Stackelberg design: ``run_certified``'s ``stackelberg_camouflage``); ``results`` the linear study's entries of
+    the designs it assessed (for the others the linear LS eavesdropper error and ARRL error are measured here).
+    Returns ``(entry, figure objects)``."""
     if P.K_explore is None:
         return {}, {}
     import warnings
@@ -353,8 +358,8 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConditioningWarning)
         warnings.simplefilter("always", AccuracyWarning)
-        out = assess_nonlinear(KundurGrid(), P, {k: cams[k] for k in DESIGNS}, seed=seed, on_violation="flag",
-                               K_reference=K_ref, **ncfg)
+        out = assess_nonlinear(KundurGrid(), P, {k: cams[k] for k in NONLINEAR_DESIGNS}, seed=seed,
+                               on_violation="flag", K_reference=K_ref, **ncfg)
     objs = out.pop("_objects")
     out["learner_warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught
                                       if issubclass(w.category, (ConditioningWarning, AccuracyWarning))})
@@ -362,13 +367,28 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
     out["reference"] = ref
     out["linear"] = {k: dict(attacker_id_error_ls=results[k]["attacker_id_error_ls"],
                              arrl_rel_error=results[k]["arrl_rel_error"],
-                             detection_time=results[k]["detection_time"]) for k in DESIGNS}
+                             detection_time=results[k]["detection_time"]) if k in results
+                     else linear_ls_numbers(P, cams[k]) for k in NONLINEAR_DESIGNS}
     out["seconds"], out["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
     for k, r in out["designs"].items():
         log(f"  {k:15s} K err {_g(r['reduced_arrl_K_error'])} (single run {_g(r['reduced_arrl_K_error_single'])})  "
-            f"eavesdropper {r['eavesdropper_error']:.4g} (linear study {results[k]['attacker_id_error_ls']:.4g})  "
+            f"eavesdropper {r['eavesdropper_error']:.4g} (linear study {out['linear'][k]['attacker_id_error_ls']:.4g})  "
             f"detected {r['attack_detected']} at {_g(r['detection_time_s'])} s  ISS margin {r['iss_margin']:.4f}")
     return out, objs
+
+
+def linear_ls_numbers(P, cam) -> dict:
+    """The linear study's LS eavesdropper error and reduced-ARRL gain error of a design it did not assess (the
+    same exploration and formulas as :func:`arrl_torch.design.assess_design`; no attack, ``detection_time``
+    None)."""
+    from arrl_torch import identify_ls, learn
+    from arrl_torch.metrics import attacker_id_error
+    with torch.no_grad():
+        _, _, data = P.explore(cam, P.substeps_eval)
+        K = learn(data, P.Q, P.R, P.K0.expand(*data.batch_shape, P.m, P.n), algorithm="reduced").K
+        A_ls = identify_ls(data.without_camouflage_record()).A
+    return dict(attacker_id_error_ls=float(attacker_id_error(A_ls, P.A).sum()),
+                arrl_rel_error=float(relative_error(K, P.K_model).max()), detection_time=None)
 
 
 def reference_gain(P, quick: bool) -> tuple[torch.Tensor, str]:
@@ -512,7 +532,8 @@ def main(argv=None):
     t_front, c_front = time.perf_counter(), time.process_time()
     front, front_what = designer_frontier(P, ccfg, args.quick, args.seed, log)
     t_front, c_front = time.perf_counter() - t_front, time.process_time() - c_front
-    nonlin, nonlin_objs = nonlinear_study(P, cams, results, args.quick, args.seed, log)
+    nonlin, nonlin_objs = nonlinear_study(P, cams | {"stackelberg": cert["stackelberg_camouflage"]}, results,
+                                          args.quick, args.seed, log)
     total = time.perf_counter() - t_total
     hist = dict(constant=opt["constant"].history, optimized_id=opt["optimized_id"].history, game=game.log)
     captions = figures(out, P, cams, objs, hist, game, cert["stackelberg"], front)

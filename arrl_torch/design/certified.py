@@ -123,6 +123,12 @@ class SecretCamouflage(NormalizedCamouflage):
         """``C_i + H(t)`` on a grid, ``(N, T, m, n)``."""
         return self._raw_grid(t_grid)
 
+    def draw(self, i: int) -> "SecretDraw":
+        """Draw ``i`` alone, ``F_i(t) = s (C_i + H(t))`` with the secret's common scale ``s``: a camouflage
+        ``(m, n)`` (``grid_values`` ``(T, m, n)``), what the defender runs once the secret is drawn; its
+        ``sup ||F_i||`` is at most the secret's ``gamma`` (the scale covers every draw)."""
+        return SecretDraw(self, i)
+
     def apparent(self) -> Camouflage:
         """The shared time-varying part ``s H(t)`` alone, ``(1, m, n)``: with it the apparent plant ``A~`` gives
         the same record as the plant ``A~ - B s C_i`` with ``F_i``, for every draw ``i`` (docs/theory.md, (7.1))."""
@@ -131,6 +137,29 @@ class SecretCamouflage(NormalizedCamouflage):
             return None
         return FunctionCamouflage(lambda t: self.scale * self.time_part.raw(t).reshape(1, self.m, self.n),
                                   self.m, self.n)
+
+
+class SecretDraw(Camouflage):
+    """One draw of a :class:`SecretCamouflage` (:meth:`SecretCamouflage.draw`): ``F(t) = s (C_i + H(t))``.
+
+    Parameters
+    ----------
+    secret : SecretCamouflage; i : int, ``0 <= i < secret.N``
+
+    ``__call__(t)`` returns ``(m, n)`` and ``grid_values(t_grid)`` ``(T, m, n)``.
+    """
+
+    def __init__(self, secret: SecretCamouflage, i: int):
+        if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < secret.N:
+            raise ParameterError(f"i: expected a draw index in [0, {secret.N}), got {i!r}")
+        self.secret, self.i, self.m, self.n = secret, i, secret.m, secret.n
+        self.gamma = secret.gamma
+
+    def __call__(self, t):
+        return self.secret.scale * self.secret.raw(t)[self.i]
+
+    def grid_values(self, t_grid: torch.Tensor) -> torch.Tensor:
+        return self.secret.scale * self.secret.raw_grid(t_grid)[self.i]
 
 
 def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
