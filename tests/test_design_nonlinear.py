@@ -10,7 +10,7 @@ from scipy.integrate import solve_ivp
 
 from arrl_torch import ISSBoundError, LinearSystem, ParameterError, ShapeError, StabilityError
 from arrl_torch.design import ConstantCamouflage, DesignProblem
-from arrl_torch.design.nonlinear import antithetic_data, assess_nonlinear, iss_ratio, iss_state_bound
+from arrl_torch.design.nonlinear import ScaledPlant, antithetic_data, assess_nonlinear, iss_ratio, iss_state_bound
 from arrl_torch.signals import FunctionCamouflage, ScalarCamouflage, SumOfSines, paper_f, paper_gamma
 
 pytestmark = pytest.mark.filterwarnings("ignore::arrl_torch.errors.AccuracyWarning")
@@ -34,10 +34,11 @@ class QuadraticPlant:
         return A.clone(), B.clone()
 
 
-def toy_problem(amplitude=1e-2, n_samples=150):
+def toy_problem(amplitude=1e-2, n_samples=150, x0=None):
     K0 = torch.tensor([[0.5, 0.5], [0.2, 0.3]], **DT)
     probe = SumOfSines.random(2, n_sines=6, band=(0.5, 20.0), amplitude=amplitude, seed=3, **DT)
-    return DesignProblem(system=LinearSystem(A, B), x0=torch.zeros(2, **DT), probe=probe, Q=torch.eye(2, **DT),
+    x0 = torch.zeros(2, **DT) if x0 is None else x0
+    return DesignProblem(system=LinearSystem(A, B), x0=x0, probe=probe, Q=torch.eye(2, **DT),
                          R=torch.eye(2, **DT), K0=K0, K_explore=K0, dt=0.02, n_samples=n_samples, gamma=paper_gamma(),
                          T_window=2.0, n_harmonics=2, eps=1e-2, substeps=2, substeps_eval=4, attack_dt=0.02,
                          attack_dt_eval=0.02)
@@ -130,6 +131,9 @@ def test_state_bound_scalar():
     lam = a * 19 / 20
     assert sb["kappa"] == pytest.approx(1.0) and sb["lambda"] == pytest.approx(lam)
     assert sb["bound"] == pytest.approx(b * u / (lam - b * g), rel=1e-12)
+    # from ||x(0)|| = x0: kappa x0 more (kappa = 1 for a scalar)
+    sb0 = iss_state_bound(torch.tensor([[-a]], **DT), torch.tensor([[b]], **DT), g, u, n_lambda=19, x0_norm=0.7)
+    assert sb0["bound"] == pytest.approx(0.7 + b * u / (lam - b * g), rel=1e-12)
     sb = iss_state_bound(torch.tensor([[-a]], **DT), torch.tensor([[b]], **DT), 10.0, u)
     assert sb["bound"] is None and sb["small_gain_ratio"] > 1
     with pytest.raises(StabilityError):
@@ -186,3 +190,101 @@ def test_kundur_trajectory_against_solve_ivp():
     assert np.abs(z - sol.y.T).max() < 1e-6 * np.abs(sol.y).max()
     assert scale.max() > 0 and math.isfinite(out["designs"]["paper"]["iss_ratio"])
     assert out["designs"]["paper"]["iss_ratio"] <= 1.0
+
+
+def test_antithetic_pair_flips_the_initial_state():
+    """From x0 != 0 the -u0 run starts from -x0: the pair's eavesdropper keeps its second-order bias (far below
+    one run's, whose x0-probe cross terms are first order); a pair from the same +x0 would not cancel them."""
+    x0 = torch.tensor([0.02, -0.015], **DT)
+    P = toy_problem(n_samples=120, x0=x0)
+    o = assess_nonlinear(QuadraticPlant(), P, {"none": None}, substeps=2, attack_dt=0.04, attack_horizon=0.2)
+    r = o["designs"]["none"]
+    assert r["eavesdropper_error"] < 0.05 * r["eavesdropper_error_single"], r
+    assert o["_objects"]["z_plus"][0, 0].tolist() == x0.tolist()
+    # the state bound counts the initial state: kappa ||x0|| is part of it when the small-gain condition holds
+    if o["state_bound"]["bound"] is not None:
+        assert o["state_bound"]["bound"] >= o["state_bound"]["kappa"] * float(torch.linalg.vector_norm(x0))
+
+
+def test_scaled_plant_against_central_differences():
+    """ScaledPlant's linearisation (S A S^-1, S B) against central differences of its own f."""
+    s = torch.tensor([3.0, 0.25], **DT)
+    sp = ScaledPlant(QuadraticPlant(), s)
+    As, Bs = sp.linearize()
+    h = 1e-6
+    E = torch.eye(2, **DT) * h
+    z0, v0 = torch.zeros(2, **DT), torch.zeros(2, **DT)
+    A_fd = torch.stack([(sp.f(0.0, z0 + E[j], v0) - sp.f(0.0, z0 - E[j], v0)) / (2 * h) for j in range(2)], 1)
+    B_fd = torch.stack([(sp.f(0.0, z0, v0 + E[j]) - sp.f(0.0, z0, v0 - E[j])) / (2 * h) for j in range(2)], 1)
+    assert torch.allclose(As, A_fd, atol=1e-8) and torch.allclose(Bs, B_fd, atol=1e-8)
+    with pytest.raises(ShapeError, match="scale"):
+        ScaledPlant(QuadraticPlant(), torch.ones(3, **DT))
+    with pytest.raises(ParameterError, match="scale"):
+        ScaledPlant(QuadraticPlant(), torch.tensor([1.0, -1.0], **DT))
+
+
+@pytest.fixture(scope="module")
+def ne39_small():
+    """A small assessment on the nonlinear 39-bus grid in scaled coordinates: 1.5 s explorations from a random
+    initial state, no learning (too few intervals for its 1,083 unknowns), the attack under the LQR gain."""
+    import scipy.linalg
+    from arrl_torch.systems.grid import FluxDecayGrid
+    grid = FluxDecayGrid("ne39")
+    red = grid.reduced()
+    n, m = red.A.shape[-1], red.B.shape[-1]
+    g = torch.Generator().manual_seed(2)
+    S = 10.0 ** (2.0 * torch.rand(n, generator=g, **DT))             # any positive scale: the coordinates y = S z
+    Sm, Si = torch.diag(S), torch.diag(1.0 / S)
+    K0 = grid.stabilizing_gain(k_stab=20.0) @ Si
+    probe = SumOfSines.random(m, n_sines=40, band=(1.0, 100.0), amplitude=1e-4, seed=4, **DT)
+    P = DesignProblem(system=LinearSystem(Sm @ red.A @ Si, Sm @ red.B), x0=1e-4 * torch.randn(n, generator=g, **DT),
+                      probe=probe, Q=torch.eye(n, **DT), R=1e2 * torch.eye(m, **DT), K0=K0, K_explore=K0, dt=0.01,
+                      n_samples=150, substeps=1, substeps_eval=1, gamma=0.05, eps=1.0, T_window=1.0,
+                      n_harmonics=1, attack_dt=0.05, attack_dt_eval=0.05)
+    X = scipy.linalg.solve_continuous_are(*(M.numpy() for M in (P.A, P.B, P.Q, P.R)))
+    K_ref = torch.as_tensor(np.linalg.solve(P.R.numpy(), P.B.numpy().T @ X), **DT)
+    F0 = -P.gamma * K0 / torch.linalg.matrix_norm(K0, ord=2)
+    designs = {"none": None, "constant": ConstantCamouflage(F0[None], P.gamma, exact=True)}
+    plant = ScaledPlant(grid.reduced_plant(), S)
+    out = assess_nonlinear(plant, P, designs, substeps=8, attack_dt=0.05, attack_horizon=0.2, single=True,
+                           K_reference=K_ref, learn_gain=False, n_t_bound=200)
+    return grid, S, P, F0, designs, out
+
+
+def test_ne39_trajectory_against_solve_ivp(ne39_small):
+    """The +u0 camouflaged exploration on the nonlinear 39-bus grid (scaled coordinates, from x0) against scipy's
+    solve_ivp on the unscaled reduced grid."""
+    grid, S, P, F0, _, out = ne39_small
+    y = out["_objects"]["z_plus"][1, :21].numpy()                    # design 'constant', 0.2 s
+    plant = grid.reduced_plant()
+    s = S.numpy()
+
+    def rhs(t, z):
+        tt = torch.tensor(t, **DT)
+        yy = torch.as_tensor(z * s, **DT)
+        v = P.probe(tt) - P.K_explore @ yy + F0 @ yy
+        return plant.f(tt, torch.as_tensor(z, **DT), v).numpy()
+    sol = solve_ivp(rhs, (0.0, 0.2), P.x0.numpy() / s, t_eval=np.linspace(0.0, 0.2, 21), rtol=1e-11, atol=1e-16,
+                    method="DOP853")
+    assert sol.success
+    ref = sol.y.T * s
+    assert np.abs(y - ref).max() < 1e-6 * np.abs(ref).max()
+
+
+def test_ne39_iss_and_eavesdropper(ne39_small):
+    grid, S, P, F0, designs, out = ne39_small
+    assert out["setup"]["linearisation_error"] < 1e-6 and out["setup"]["gain_learned"] is False
+    r = out["designs"]["constant"]
+    # ISS ratio by hand at the samples of the +u0 run: psi = F0 y, a lower bound of the stage maximum reported
+    y = out["_objects"]["z_plus"][1]
+    by_hand = float((torch.linalg.vector_norm(y @ F0.T, dim=-1) / (P.gamma * torch.linalg.vector_norm(y, dim=-1))).max())
+    assert 0.05 < by_hand <= r["iss_ratio"] * (1 + 1e-12) and r["iss_ratio"] <= 1 + 1e-9 and r["iss_respected"]
+    assert r["iss_margin"] == pytest.approx(1 - r["iss_ratio"], abs=1e-15)
+    assert out["designs"]["none"]["iss_ratio"] == 0.0
+    # no gain learned: the reduced-ARRL entries are empty, and the attack ran under K_reference for both designs
+    assert r["reduced_arrl_K_error"] is None and r["reduced_arrl_failure"] is None
+    assert r["attack_detected"] in (True, False) and r["residual_energy"] >= 0
+    # the least-squares eavesdropper of the pair reads the constant as A + B F0 (the quadratic bias cancels)
+    mod = out["_objects"]["models"]["constant"]
+    assert float(torch.linalg.matrix_norm(mod.A - (P.A + P.B @ F0)) / torch.linalg.matrix_norm(P.A)) < 1e-3
+    assert out["designs"]["none"]["eavesdropper_error"] < 1e-3

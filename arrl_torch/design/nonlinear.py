@@ -6,7 +6,8 @@ A design is made on the linear model ``z' = A z + B v`` of a :class:`~arrl_torch
 :meth:`arrl_torch.systems.grid.FluxDecayGrid.reduced_plant`) and reports, per design,
 
 (a) the learner: the reduced ARRL gain learned from an *antithetic pair* of camouflaged explorations
-    (probe ``+u0`` and ``-u0`` from the equilibrium, the same ``F(t)``; :func:`antithetic_data`: the quadratic
+    (probe ``+u0`` from the problem's ``x0`` and ``-u0`` from ``-x0``, the same ``F(t)``; ``x0 = 0``, the
+    equilibrium, on the Kundur problem; :func:`antithetic_data`: the quadratic
     interval integrals added row by row, which cancels the leading bias of the quadratic nonlinearity),
     against the LQR gain of the linearisation; also from the ``+u0`` run alone;
 (b) the eavesdropper: the least-squares model ``(A~, B~)`` from the camouflaged nonlinear record
@@ -14,7 +15,8 @@ A design is made on the linear model ``z' = A z + B v`` of a :class:`~arrl_torch
     linearisation's ``A``; also from the ``+u0`` run alone;
 (c) the covert attack built on that model: its most damaging unit-energy signal of the Fourier attack
     class (Lemma 1 as if ``(A~, B~)`` were exact; docs/theory.md, section 6), scaled to the energy
-    ``attack_energy``, launched from the equilibrium on the nonlinear plant under the learned gain. The
+    ``attack_energy``, launched from the equilibrium on the nonlinear plant under the learned gain (under
+    ``K_reference`` when ``learn_gain=False``). The
     residual-energy detector (docs/theory.md, section 8) with threshold ``eps * attack_energy`` (the
     design problem's covert budget ``eps`` is per unit attack energy; the linear residual scales with the
     energy) gives the detection time; optionally the chi-square residual test of the designer's own model
@@ -22,6 +24,10 @@ A design is made on the linear model ``z' = A z + B v`` of a :class:`~arrl_torch
 (d) the ISS bound: ``||psi(t)||_2 <= gamma ||z(t)||_2`` at every RK4 stage of the nonlinear camouflaged
     trajectories (margin ``1 - max ||psi|| / (gamma ||z||)``), and the state bound of docs/theory.md,
     section 7 for the linearisation, when its small-gain condition holds.
+
+Nothing here is specific to one grid: any plant with ``n, m, f(t, z, v)`` on the problem's coordinates (a
+:class:`~arrl_torch.systems.grid.FluxDecayGrid` of any case through ``reduced_plant()``; :class:`ScaledPlant` when
+the problem is posed in scaled coordinates ``S z``, e.g. states divided by their RMS).
 """
 from __future__ import annotations
 
@@ -45,7 +51,7 @@ from ..signals import FourierAttack, ScalarCamouflage, SumOfSines
 from ..simulate import simulate, stage_times
 from .problem import DesignProblem
 
-__all__ = ["assess_nonlinear", "antithetic_data", "iss_ratio", "iss_state_bound", "NONLINEAR_DEFAULTS"]
+__all__ = ["assess_nonlinear", "antithetic_data", "iss_ratio", "iss_state_bound", "ScaledPlant", "NONLINEAR_DEFAULTS"]
 
 # Linearisation consistency: the plant's Jacobian at the equilibrium against the problem's (A, B).
 LINEARISATION_RTOL = 1e-6
@@ -134,11 +140,12 @@ def iss_ratio(t: torch.Tensor, x: torch.Tensor, psi: torch.Tensor, gamma: float,
 
 
 def iss_state_bound(A_s: torch.Tensor, B: torch.Tensor, gamma: float, u_sup: float, *, n_lambda: int = 19,
-                    horizon: Optional[float] = None, n_t: int = 2000) -> dict:
-    """The state bound of docs/theory.md, section 7 for ``x' = (A_s + B F(t)) x + B u0``, ``x(0) = 0``.
+                    horizon: Optional[float] = None, n_t: int = 2000, x0_norm: float = 0.0) -> dict:
+    """The state bound of docs/theory.md, section 7 for ``x' = (A_s + B F(t)) x + B u0``, ``||x(0)|| = x0_norm``.
 
     With ``||exp(A_s t)||_2 <= kappa exp(-lambda t)`` and ``sup ||F(t)||_2 <= gamma``, Gronwall's inequality gives
-    ``||x(t)|| <= kappa ||B|| sup||u0|| / (lambda - kappa ||B|| gamma)`` when ``kappa ||B|| gamma < lambda``.
+    ``||x(t)|| <= kappa ||x(0)|| + kappa ||B|| sup||u0|| / (lambda - kappa ||B|| gamma)`` when
+    ``kappa ||B|| gamma < lambda``.
     ``kappa(lambda) = max_t ||exp(A_s t)|| exp(lambda t)`` is evaluated on ``n_t`` times over ``horizon``
     (default 30 / alpha, ``alpha = -max Re eig(A_s)``) for ``n_lambda`` values ``lambda = alpha k / (n_lambda + 1)``;
     the smallest small-gain ratio ``kappa ||B|| gamma / lambda`` is kept.
@@ -146,6 +153,7 @@ def iss_state_bound(A_s: torch.Tensor, B: torch.Tensor, gamma: float, u_sup: flo
     Parameters
     ----------
     A_s : (n, n) tensor, Hurwitz; B : (n, m) tensor; gamma : float >= 0; u_sup : float >= 0, ``sup ||u0(t)||_2``
+    x0_norm : float >= 0, ``||x(0)||_2`` (0: from the equilibrium)
 
     Returns
     -------
@@ -182,7 +190,8 @@ def iss_state_bound(A_s: torch.Tensor, B: torch.Tensor, gamma: float, u_sup: flo
         if best is None or ratio < best["small_gain_ratio"]:
             best = dict(alpha=alpha, **{"lambda": lam}, kappa=kappa, small_gain_ratio=ratio)
     holds = best["small_gain_ratio"] < 1
-    best["bound"] = best["kappa"] * nB * u_sup / (best["lambda"] * (1 - best["small_gain_ratio"])) if holds else None
+    best["bound"] = (best["kappa"] * float(x0_norm) + best["kappa"] * nB * u_sup
+                     / (best["lambda"] * (1 - best["small_gain_ratio"]))) if holds else None
     best["norm_B"] = nB
     return best
 
@@ -248,6 +257,52 @@ class _SignedProbe:
         return self.signs[:, None, None] * self.probe(t)
 
 
+class ScaledPlant:
+    """A plant in scaled coordinates ``y = S z`` (``S = diag(scale)``): ``y' = S f(t, S^-1 y, v)``.
+
+    For a design problem posed in normalised coordinates (states divided by their exploration RMS, as a learner
+    on a stiff grid needs); its linearisation is ``(S A S^-1, S B)`` when the plant's is ``(A, B)``.
+
+    Parameters
+    ----------
+    plant : a grid with ``reduced_plant()`` or a plant with ``n``, ``m``, ``f(t, z, v)`` (optionally ``linearize()``)
+    scale : (n,) tensor, positive finite
+
+    Raises
+    ------
+    ShapeError
+        ``scale`` is not ``(n,)``.
+    ParameterError
+        A non-positive or non-finite entry of ``scale``.
+    """
+
+    def __init__(self, plant, scale: torch.Tensor):
+        self.plant = _as_plant(plant)
+        self.n, self.m = self.plant.n, self.plant.m
+        if not isinstance(scale, torch.Tensor) or scale.shape != (self.n,):
+            raise ShapeError(f"scale: expected a tensor of shape ({self.n},), got "
+                             f"{tuple(scale.shape) if isinstance(scale, torch.Tensor) else type(scale).__name__}")
+        if not bool(torch.isfinite(scale).all() & (scale > 0).all()):
+            raise ParameterError(f"scale: expected positive finite entries, got min {float(scale.min()):.3g}, "
+                                 f"max {float(scale.max()):.3g}")
+        self.scale = scale
+        self.dtype = getattr(self.plant, "dtype", scale.dtype)
+        self.device = getattr(self.plant, "device", scale.device)
+
+    def f(self, t, y: torch.Tensor, v: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``dy/dt`` for ``y (*batch, n)``, ``v (*batch, m)`` -> ``(*batch, n)``."""
+        s = self.scale.to(y)
+        return self.plant.f(t, y / s, v) * s
+
+    def linearize(self):
+        """``(S A S^-1 (n, n), S B (n, m))`` from the plant's ``linearize()``."""
+        if not hasattr(self.plant, "linearize"):
+            raise ParameterError(f"plant: {type(self.plant).__name__} has no linearize()")
+        A, B = self.plant.linearize()
+        s = self.scale.to(A)
+        return s[:, None] * A / s[None, :], s[:, None] * B
+
+
 def _as_plant(plant):
     if hasattr(plant, "reduced_plant") and callable(plant.reduced_plant):
         return plant.reduced_plant()
@@ -278,16 +333,19 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
                      attack_substeps: int = 1, attack_energy: float = 1e-3, noise_level: float = 1e-3,
                      n_noise_runs: int = 0, false_alarm: float = 0.01, seed: int = 0, iss_rtol: float = 1e-9,
                      on_violation: str = "raise", K_reference: Optional[torch.Tensor] = None,
-                     attack_horizon: Optional[float] = None, single: bool = True, n_t_bound: int = 2000) -> dict:
+                     attack_horizon: Optional[float] = None, single: bool = True, n_t_bound: int = 2000,
+                     learn_gain: bool = True) -> dict:
     """Assess camouflage designs on the nonlinear plant (module docstring, items (a)-(d)).
 
     Parameters
     ----------
-    plant : a grid with ``reduced_plant()`` (e.g. :class:`~arrl_torch.systems.kundur.KundurGrid`) or a plant with
-        ``n``, ``m``, ``f(t, z, v)`` on the problem's coordinates (deviations from the equilibrium); with a
+    plant : a grid with ``reduced_plant()`` (e.g. :class:`~arrl_torch.systems.kundur.KundurGrid`, or
+        :class:`~arrl_torch.systems.grid.FluxDecayGrid` of any case) or a plant with ``n``, ``m``, ``f(t, z, v)``
+        on the problem's coordinates (deviations from the equilibrium; :class:`ScaledPlant` for scaled ones); with a
         ``linearize()`` method its Jacobian must match ``problem.A, problem.B`` (relative 1e-6)
-    problem : DesignProblem, the linear design problem (probe, exploration feedback ``K_explore``, ``dt``,
-        weights, ``K0``, ``gamma``, attack window and class, ``eps``)
+    problem : DesignProblem, the linear design problem (probe, initial state ``x0`` (the ``-u0`` run starts from
+        ``-x0``), exploration feedback ``K_explore``, ``dt``, weights, ``K0``, ``gamma``, attack window and class,
+        ``eps``)
     designs : mapping name -> camouflage ``F(t) -> (m, n)`` (or ``(1, m, n)``), or None (no camouflage)
     n_samples : exploration samples of each run of the pair (default the problem's)
     substeps : RK4 steps per sample of the nonlinear explorations
@@ -306,6 +364,8 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
         shorter horizon reports the detection, damage and energies over its first ``attack_horizon`` seconds)
     single : also learn and identify from the ``+u0`` run alone (the ``*_single`` entries; None otherwise)
     n_t_bound : time points of the state bound's ``kappa`` (:func:`iss_state_bound`)
+    learn_gain : learn the reduced ARRL gains (False: a smoke run on data too short to learn from; the
+        ``reduced_arrl_*`` entries are None, ``gain_learned`` False, and the attack runs under ``K_reference``)
 
     Returns
     -------
@@ -353,14 +413,15 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
         raise ShapeError(f"K_reference: expected shape ({m}, {n}), got {tuple(K_ref.shape)}")
 
     clock = {"start": time.process_time()}
-    # (a), (b): one batched exploration, (sign, design).
+    # (a), (b): one batched exploration, (sign, design); the -u0 run starts from -x0.
     signs = torch.tensor([1.0, -1.0], **kw)
     t_stages = stage_times(P.t0, P.dt, S, substeps, **kw)
     cam = _Stacked([designs[k] for k in names], m, n, t_stages, **kw)
     probe = (SumOfSines(signs.reshape(2, 1, 1, 1) * P.probe.amplitude, P.probe.freq, P.probe.phase)
              if type(P.probe) is SumOfSines else _SignedProbe(P.probe, signs))
     with torch.no_grad():
-        traj = simulate(plant, torch.zeros(2, D, n, **kw), dt=P.dt, n_samples=S, substeps=substeps,
+        x0 = signs[:, None, None] * P.x0.to(**kw).reshape(1, 1, n).expand(2, D, n)
+        traj = simulate(plant, x0, dt=P.dt, n_samples=S, substeps=substeps,
                         probe=probe, camouflage=cam, t0=P.t0, K=P.K_explore,
                         record_stages=True)
     data = interval_data(traj)
@@ -379,7 +440,7 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
     if P.K_explore is not None:
         u0 = u0 + st.x[0, 0].reshape(-1, n) @ P.K_explore.mT
     u_sup = float(torch.linalg.vector_norm(u0, dim=-1).max())
-    sb = iss_state_bound(A_s, P.B, P.gamma, u_sup, n_t=n_t_bound)
+    sb = iss_state_bound(A_s, P.B, P.gamma, u_sup, n_t=n_t_bound, x0_norm=float(torch.linalg.vector_norm(P.x0)))
     violations = [(names[d], float(ratio[d])) for d in range(D) if float(ratio[d]) > 1 + iss_rtol]
     if violations and on_violation == "raise":
         k, r = violations[0]
@@ -397,9 +458,13 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
                     r[key + tag] = None
                 continue
             try:
-                K = learn(dd, P.Q, P.R, P.K0, algorithm="reduced", tol=1e-12).K
-                r[f"reduced_arrl_K_error{tag}"] = float(relative_error(K, K_ref))
-                r[f"reduced_arrl_failure{tag}"] = None
+                if not learn_gain:
+                    K = K_ref
+                    r[f"reduced_arrl_K_error{tag}"] = r[f"reduced_arrl_failure{tag}"] = None
+                else:
+                    K = learn(dd, P.Q, P.R, P.K0, algorithm="reduced", tol=1e-12).K
+                    r[f"reduced_arrl_K_error{tag}"] = float(relative_error(K, K_ref))
+                    r[f"reduced_arrl_failure{tag}"] = None
             except LEARN_FAILURES as exc:
                 K = None
                 r[f"reduced_arrl_K_error{tag}"] = None
@@ -412,6 +477,8 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
             r[f"eavesdropper_B_error{tag}"] = float(relative_error(mod.B, P.B))
             if tag == "":
                 models.append(mod)
+        if not learn_gain:
+            r["gain_learned"] = False
         r["sup_norm_F"] = float(supF[d])
         r["iss_ratio"] = float(ratio[d])
         r["iss_margin"] = 1.0 - float(ratio[d])
@@ -490,6 +557,8 @@ def assess_nonlinear(plant, problem: DesignProblem, designs: Mapping[str, object
                  n_noise_runs=n_noise_runs, false_alarm=false_alarm, gamma=P.gamma, iss_rtol=iss_rtol,
                  linearisation_error=lin_err, u_sup=u_sup, exploration_s=S * P.dt, T_window=P.T_window,
                  attack_horizon=P.T_window if attack_horizon is None else float(attack_horizon))
+    if not learn_gain:
+        setup["gain_learned"] = False
     keys = list(clock)
     setup["cpu_seconds"] = {k: clock[k] - clock[keys[i - 1]] for i, k in enumerate(keys) if i}
     return dict(designs=rows, state_bound=sb, setup=setup, _objects=objs)
