@@ -344,7 +344,7 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
     """The designs on the nonlinear Kundur grid (``results.json`` key ``nonlinear``); ``({}, {})`` on the
     consensus network (it has no nonlinear model). ``cams`` holds every name of ``NONLINEAR_DESIGNS`` (the
     Stackelberg design: ``run_certified``'s ``stackelberg_camouflage``); ``results`` the linear study's entries of
-    the designs it assessed (for the others the linear LS eavesdropper error and ARRL error are measured here).
+    the designs it assessed (for the others the linear LS eavesdropper error is measured here, :func:`linear_ls_numbers`).
     Returns ``(entry, figure objects)``."""
     if P.K_explore is None:
         return {}, {}
@@ -378,17 +378,16 @@ def nonlinear_study(P, cams, results, quick: bool, seed: int, log) -> tuple[dict
 
 
 def linear_ls_numbers(P, cam) -> dict:
-    """The linear study's LS eavesdropper error and reduced-ARRL gain error of a design it did not assess (the
-    same exploration and formulas as :func:`arrl_torch.design.assess_design`; no attack, ``detection_time``
-    None)."""
-    from arrl_torch import identify_ls, learn
+    """The linear study's LS eavesdropper error of a design it did not assess (the same exploration and formula
+    as :func:`arrl_torch.design.assess_design`); ``arrl_rel_error`` and ``detection_time`` None (not measured:
+    the learner and the attack would double the cost of this entry)."""
+    from arrl_torch import identify_ls
     from arrl_torch.metrics import attacker_id_error
     with torch.no_grad():
         _, _, data = P.explore(cam, P.substeps_eval)
-        K = learn(data, P.Q, P.R, P.K0.expand(*data.batch_shape, P.m, P.n), algorithm="reduced").K
         A_ls = identify_ls(data.without_camouflage_record()).A
-    return dict(attacker_id_error_ls=float(attacker_id_error(A_ls, P.A).sum()),
-                arrl_rel_error=float(relative_error(K, P.K_model).max()), detection_time=None)
+    return dict(attacker_id_error_ls=float(attacker_id_error(A_ls, P.A).sum()), arrl_rel_error=None,
+                detection_time=None)
 
 
 def reference_gain(P, quick: bool) -> tuple[torch.Tensor, str]:
