@@ -15,7 +15,8 @@ from _common import atomic_path, pyplot, write_text
 from _plots import PNG_OPTIONS
 
 __all__ = ["fig_power_flow", "fig_modes", "fig_mode_shapes", "fig_convergence", "fig_attack", "fig_residual",
-           "fig_sweep", "fig_design", "g", "md_table", "write_report"]
+           "fig_sweep", "fig_design", "fig_nonlinear_camouflage", "report_nonlinear_camouflage", "g", "md_table",
+           "write_report"]
 
 
 def g(v, spec=".3g") -> str:
@@ -285,6 +286,7 @@ def write_report(path, r, cfg):
               ("detection_time", ".3g")]
         names = [k for k in dz if isinstance(dz[k], dict)]
         L += md_table(["design"] + [k for k, _ in ks], [[n] + [g(dz[n][k], sp) for k, sp in ks] for n in names])
+    L += report_nonlinear_camouflage(r.get("nonlinear_camouflage"))
     L += report_cost(r)
     L += ["", "## Figures", ""] + [f"* `{f}`" for f in r["figures"]] + [""]
     write_text(path, "\n".join(L))
@@ -361,3 +363,118 @@ def report_nonlinear(nl) -> list:
         slopes.append(f"`{k}`: {', '.join(sl) if sl else '-'}")
     return L + ["", "Local exponents `d log(error) / d log(a)` between consecutive amplitudes: " + "; ".join(slopes)
                 + ". Where the error sits at the RK4 floor of the exploration the exponent is near 0."]
+
+
+def fig_nonlinear_camouflage(out, nl: dict, objs: dict):
+    """(d) the designs on the nonlinear grid: learner, eavesdropper, covert attack, ISS ratio."""
+    plt = pyplot()
+    rows = nl["designs"]
+    names = list(rows)
+    xs = np.arange(len(names))
+    nan = lambda v: np.nan if v is None else v  # noqa: E731
+    fig, ax = plt.subplots(1, 4, figsize=(17, 4.2))
+    w = 0.38
+    learned = nl["setup"].get("gain_learned", True)
+    for k, (key, lab) in enumerate((("reduced_arrl_K_error", "antithetic pair (+u0, -u0)"),
+                                    ("reduced_arrl_K_error_single", "one exploration (+u0)"))):
+        v = [rows[d].get(key) for d in names]
+        if not learned or (all(z is None for z in v) and not any(rows[d].get(key.replace("K_error", "failure"))
+                                                                 for d in names)):
+            continue
+        ax[0].bar(xs + (k - 0.5) * w, [nan(z) for z in v], w, label=lab, color=f"C{k}")
+        for i, z in enumerate(v):
+            if z is None and rows[names[i]].get(key.replace("K_error", "failure")):
+                ax[0].annotate("learner stopped", (xs[i] + (k - 0.5) * w, 0.03), xycoords=("data", "axes fraction"),
+                               ha="center", va="bottom", fontsize=7, rotation=90)
+    if nl["config"].get("K_tol") is not None:
+        ax[0].axhline(nl["config"]["K_tol"], color="k", ls="--", lw=0.8, label=f"tolerance {nl['config']['K_tol']:g}")
+    if any(rows[d]["reduced_arrl_K_error"] is not None for d in names):
+        ax[0].set_yscale("log")
+    else:
+        ax[0].set_ylim(0, 1)
+    if not learned:
+        ax[0].text(0.5, 0.5, "no gain learned in this configuration\n(data too short for the 1,083 unknowns)",
+                   ha="center", va="center", transform=ax[0].transAxes, fontsize=8)
+    ax[0].set(ylabel=r"reduced ARRL gain error $\|K - K^*\|_F / \|K^*\|_F$ (-)",
+              title="learner on the nonlinear grid\n(K* = control.lqr on the linearisation)")
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend(fontsize=6.5, loc="upper left")
+    for k, (key, lab) in enumerate((("eavesdropper_error", "nonlinear record (pair)"),
+                                    ("eavesdropper_error_single", "nonlinear record (+u0)"))):
+        v = [rows[d].get(key) for d in names]
+        if all(z is None for z in v):
+            continue
+        ax[1].bar(xs + (k - 0.5) * w, [np.nan if z is None else max(z, 1e-16) for z in v], w, label=lab,
+                  color=f"C{k + 2}")
+    ax[1].set_yscale("log")
+    ax[1].set(ylabel=r"LS eavesdropper error $\|\tilde A - A\|_F / \|A\|_F$ (-)", title="the eavesdropper's model error")
+    ax[1].legend(fontsize=6.5, loc="upper left")
+    att = (objs or {}).get("attack") or {}
+    if att:
+        t = att["t"].numpy()
+        for j, d in enumerate(att["names"]):
+            e = att["residual_energy"][j].numpy()
+            ax[2].semilogy(t, np.where(e > 0, e, np.nan), color=f"C{names.index(d)}", label=d)
+        ax[2].axhline(att["threshold"], color="k", ls="--", lw=0.8,
+                      label=rf"threshold $\varepsilon E_a$ = {att['threshold']:.3g}")
+        ax[2].legend(fontsize=6.5, loc="lower right")
+    else:
+        ax[2].text(0.5, 0.5, "no attack run:\nno design's learner produced a gain\n(this configuration's data are "
+                   "too short)", ha="center", va="center", transform=ax[2].transAxes, fontsize=8)
+    ax[2].set(xlabel="time since the attack start (s)",
+              ylabel=r"residual energy $\int_0^t \|r\|_2^2\,d\tau$ (normalised units$^2$ s)",
+              title=f"covert attack on the nonlinear grid\n(attack energy {nl['setup']['attack_energy']:g} pu$^2$ s"
+                    + ("" if learned else ", under the LQR gain") + ")")
+    gamma = nl["setup"]["gamma"]
+    ax[3].bar(xs - 0.2, [rows[d]["iss_ratio"] for d in names], 0.4, color="C1",
+              label=r"$\max_t \|\psi(t)\|_2 / (\gamma \|z(t)\|_2)$ on the trajectories")
+    ax[3].bar(xs + 0.2, [rows[d]["sup_norm_F"] / gamma for d in names], 0.4, color="C0",
+              label=r"$\max_t \|F(t)\|_2 / \gamma$ on the RK4 stages")
+    ax[3].axhline(1.0, color="k", ls="--", lw=1, label=rf"ISS bound $\gamma$ = {gamma:.4g}")
+    ax[3].set(ylabel="ratio to the ISS bound (-)", title="ISS bound on the nonlinear trajectories", ylim=(0, 1.35))
+    ax[3].legend(fontsize=6.5, loc="upper left")
+    for a in (ax[0], ax[1], ax[3]):
+        a.set_xticks(xs)
+        a.set_xticklabels(names, rotation=20, ha="right", fontsize=7)
+        a.set_xlabel("camouflage design")
+    return _save(fig, out, "ne39_nonlinear_camouflage.png")
+
+
+def report_nonlinear_camouflage(nl) -> list:
+    """(d) the designs on the nonlinear grid (results.json key ``nonlinear_camouflage``)."""
+    if not nl:
+        return []
+    s, c, dp, rows = nl["setup"], nl["config"], nl["design_problem"], nl["designs"]
+    cpu = nl["cpu_seconds"]
+    L = ["", "## Designed camouflage on the nonlinear grid", "",
+         f"Designs made on the linearised grid in normalised coordinates (`design_problem`: {c['design']['T']:g} s "
+         f"exploration, probe and initial state at amplitude {c['probe_amplitude']:g}, gamma = {dp['gamma']:.4g}; "
+         f"best constant after {c['design']['steps']} Adam steps"
+         + ("" if c["fourier"] else ", no optimised Fourier design in this configuration") + "), each run on the "
+         f"nonlinear grid (`arrl_torch.design.nonlinear.assess_nonlinear`, the grid in the same normalised "
+         f"coordinates): an antithetic pair of {s['exploration_s']:g} s explorations (+u0 from x0, -u0 from -x0) at "
+         f"{s['substeps']} RK4 substeps per {s['dt']:g} s; gain errors against {nl['reference']}. The eavesdropper's "
+         f"Lemma-1 attack (energy {s['attack_energy']:g}) runs from the equilibrium under the learned gain for "
+         f"{s['attack_horizon']:g} s and is flagged once its residual energy exceeds eps x energy = "
+         f"{s['detector_threshold']:.3g}"
+         + (f"; P(detect) / false alarm: the chi-square test of the designer's model over {s['n_noise_runs']} noisy "
+            "runs" if s["n_noise_runs"] else "") + ". ISS ratio: max ||psi|| / (gamma ||z||) over every RK4 stage of "
+         "both runs (<= 1: the bound holds; margin = 1 - ratio).", ""]
+    L += md_table(["design", "K err (pair)", "K err (single)", "eavesdropper err (pair / single)", "detected",
+                   "detection time (s)", "residual energy", "P(detect)", "false alarm", "ISS ratio", "ISS margin"],
+                  [[d, g(r["reduced_arrl_K_error"]) if r["reduced_arrl_failure"] is None else "failed",
+                    g(r.get("reduced_arrl_K_error_single")) if r.get("reduced_arrl_failure_single") is None else "failed",
+                    f"{g(r['eavesdropper_error'], '.4g')} / {g(r.get('eavesdropper_error_single'), '.4g')}",
+                    "n/a" if r["attack_detected"] is None else ("yes" if r["attack_detected"] else "no"),
+                    g(r["detection_time_s"]), g(r.get("residual_energy")), g(r.get("detection_probability")),
+                    g(r.get("false_alarm_rate")), f"{r['iss_ratio']:.6f}", f"{r['iss_margin']:.6f}"]
+                   for d, r in rows.items()])
+    fails = {d: r["reduced_arrl_failure"] for d, r in rows.items() if r["reduced_arrl_failure"]}
+    if fails:
+        L += ["", "Learner stopped: " + "; ".join(f"`{d}`: {m}" for d, m in list(fails.items())[:2])
+              + ("" if len(fails) <= 2 else f" (and {len(fails) - 2} more, results.json)") + "."]
+    L += ["", "Left out: " + "; ".join(nl["left_out"]) + ".",
+          "", f"CPU time: design problem {cpu['design_problem']:.1f} s, designs {cpu['design']:.1f} s ("
+          + ", ".join(f"{k} {v:.1f} s" for k, v in cpu["design_per_optimised"].items()) + "), nonlinear assessment "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in cpu["assessment"].items()) + f"; total {cpu['total']:.1f} s."]
+    return L

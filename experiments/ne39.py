@@ -15,9 +15,12 @@ Kron reduction. Coordinates ``z`` (38): angles relative to machine 10 (9), speed
     ``f``) from one batched exploration; covert attack on both designs with the residual detector.
 (b) The nonlinear grid explored the same way, a sweep of probe amplitudes with antithetic pairs.
 (c) Camouflage designed by gradient (arrl_torch.design) on the linearised model in normalised coordinates.
+(d) The paper's, the best constant and (full run) the optimised Fourier camouflage designed the same way, run on the
+    nonlinear grid (arrl_torch.design.nonlinear.assess_nonlinear): reduced-ARRL gain error with antithetic probes,
+    the eavesdropper's error, detection of its covert attack, the ISS ratio on the nonlinear trajectories.
 
 Writes ``results.json``, ``report.md`` and the figures into ``--out`` (an :class:`arrl_torch.sweep.RunFolder`:
-``INCOMPLETE`` while running, ``COMPLETE`` with provenance at the end; the finished parts (a), (b), (c) are kept
+``INCOMPLETE`` while running, ``COMPLETE`` with provenance at the end; the finished parts (a)-(d) are kept
 there until the run completes, for ``--resume``); prints one PASS or FAIL line and exits 1 when an acceptance
 check fails. Theory: docs/theory.md, sections 6-9 and 12; the case and its choices: docs/ne39.md.
 """
@@ -373,25 +376,32 @@ def make_attack(s, cfg):
                         n_sines=a["n_sines"], band=tuple(a["band_rad_s"]))
 
 
-def design_study(s, cfg, progress):
-    """Camouflage designed on the linearised grid in normalised coordinates ``S z`` (``S`` = 1 / RMS).
+def design_problem(s, cfg, dc, amplitude=None):
+    """The design problem on the linearised grid in normalised coordinates ``S z`` (``S`` = 1 / RMS of the
+    linear study's nominal exploration) and the numbers that define it.
 
-    The covert-damage problem is posed for unit-energy attacks. At the noise threshold (an attack of the attack
-    study's energy ``E_a`` is covert while its residual energy stays below the measurement noise's,
+    ``dc``: ``T`` (exploration, s), ``substeps``, ``substeps_eval``, ``harmonics``; ``amplitude``: the probe's (and
+    the random initial state's) amplitude, default the study's ``cfg["probe"]["amplitude"]``. The covert-damage
+    problem is posed for unit-energy attacks. At the noise threshold (an attack of the attack study's energy
+    ``E_a`` is covert while its residual energy stays below the measurement noise's,
     ``eps_noise = n sigma^2 T_window / E_a``, ``sigma = noise_level`` in normalised units) every camouflage leaves
-    no covert attack and the damage objective is flat; the design uses ``eps`` = the median residual energy of
-    the unit attacks against the paper's camouflage (the median eigenvalue of its residual Gramian).
+    no covert attack and the damage objective is flat; the problem's ``eps`` is the median residual energy of
+    the unit attacks against the paper's camouflage (the median eigenvalue of its residual Gramian; independent of
+    the probe's amplitude: the linear record's LS model is). Returns ``(P, info)``; ``info`` holds ``gamma``,
+    ``eps``, ``eps_noise``, ``paper_residual_gramian_eig``, ``attack_energy``, ``T_explore`` and (not for JSON)
+    ``_K0n``, ``_Mn`` (K0 and the paper's M in normalised coordinates).
     """
-    dc, S = cfg["design"], s["scale"]
+    S = s["scale"]
+    amp = cfg["probe"]["amplitude"] if amplitude is None else amplitude
     Sm, Si = torch.diag(S), torch.diag(1.0 / S)
     K0n, Mn = s["K0"] @ Si, s["M"] @ Si
-    probe = scaled_probe(s["probe_unit"], cfg["probe"]["amplitude"])
+    probe = scaled_probe(s["probe_unit"], amp)
     gamma = PAPER_F_SUP * float(torch.linalg.matrix_norm(Mn, ord=2))
     Tw = cfg["T_end"] - cfg["T_attack"]
     atk, tt = make_attack(s, cfg), cfg["T_attack"] + cfg["dt"] * torch.arange(int(round(Tw / cfg["dt"])) + 1)
     E_a = float(torch.trapezoid(torch.stack([atk(t).pow(2).sum() for t in tt.double()]), tt.double()))
     eps_noise = s["grid"].n * cfg["noise_level"] ** 2 * Tw / E_a
-    P = DesignProblem(system=LinearSystem(Sm @ s["A"] @ Si, Sm @ s["B"]), x0=S * cfg["probe"]["amplitude"] * s["x0_unit"],
+    P = DesignProblem(system=LinearSystem(Sm @ s["A"] @ Si, Sm @ s["B"]), x0=S * amp * s["x0_unit"],
                       probe=probe, Q=Si @ s["Q"] @ Si, R=s["R"], K0=K0n, K_explore=K0n, dt=cfg["dt"],
                       n_samples=int(round(dc["T"] / cfg["dt"])), substeps=dc["substeps"],
                       substeps_eval=dc["substeps_eval"], gamma=gamma, eps=eps_noise, T_window=Tw,
@@ -399,25 +409,52 @@ def design_study(s, cfg, progress):
     with torch.no_grad():
         ev = torch.linalg.eigvalsh(P.metrics(ScalarCamouflage(paper_f, Mn), attacker="ls")["gramians"].H_r)
     P.eps = eps = float(ev.median())
-    mask = (K0n != 0).to(K0n.dtype)          # each machine modulates its own speed feedback
-    g = torch.Generator().manual_seed(cfg["seed"])
+    return P, {"gamma": gamma, "eps": eps, "eps_noise": eps_noise, "paper_residual_gramian_eig": [float(ev.min()),
+               float(ev.max())], "attack_energy": E_a, "T_explore": dc["T"], "_K0n": K0n, "_Mn": Mn}
+
+
+def design_camouflages(P, info, dc, seed, progress, *, fourier: bool, tag="(c) design"):
+    """The designs on ``P`` (:func:`design_problem`): ``none``, the paper's ``f(t) 0.3 K0``, the best constant
+    within ``gamma`` (``dc["steps"]`` Adam steps on the LS eavesdropper's covert damage from a seeded start near
+    ``-K0``; 0 steps: the start) and, with ``fourier``, a Fourier camouflage maximising the eavesdropper's error.
+    Every design uses only the entries of ``K0`` (each machine modulates its own speed feedback). Returns ``(cams,
+    histories, CPU seconds per optimised design)``."""
+    K0n, Mn, gamma = info["_K0n"], info["_Mn"], info["gamma"]
+    mask = (K0n != 0).to(K0n.dtype)
+    g = torch.Generator().manual_seed(seed)
     base = -K0n / torch.linalg.matrix_norm(K0n, ord=2)
-    G0 = base + 0.1 * base.abs().max() * mask * torch.randn(1, *base.shape, generator=g, dtype=S.dtype)
-    progress(f"(c) design: best constant (covert damage), {dc['steps']} Adam steps")
+    G0 = base + 0.1 * base.abs().max() * mask * torch.randn(1, *base.shape, generator=g, dtype=K0n.dtype)
+    progress(f"{tag}: best constant (covert damage), {dc['steps']} Adam steps")
+    c0 = time.process_time()
     rc = optimize(P, lambda ps: ConstantCamouflage(ps[0] * mask, gamma), [G0], "damage_ls", steps=dc["steps"],
                   lr=0.05, log=progress)
+    cpu = {"best constant": time.process_time() - c0}
     tg, K = P.t_grid(), dc["harmonics"]
-    coef0 = torch.randn(1, *base.shape, 2 * K + 1, generator=g, dtype=S.dtype) * mask[..., None]
+    coef0 = torch.randn(1, *base.shape, 2 * K + 1, generator=g, dtype=K0n.dtype) * mask[..., None]
     four = lambda ps, ex=False, grid=tg: FourierCamouflage(ps[0] * mask[..., None], gamma, grid, t0=0.0,  # noqa: E731
                                                          T_window=P.T_explore, exact=ex)
     cams = {"none": None, "paper f(t) 0.3 K0": ScalarCamouflage(paper_f, Mn),
             "best constant": ConstantCamouflage(rc.best_params[0] * mask, gamma, exact=True)}
-    out = {"gamma": gamma, "eps": eps, "eps_noise": eps_noise, "paper_residual_gramian_eig": [float(ev.min()),
-           float(ev.max())], "attack_energy": E_a, "T_explore": dc["T"], "constant_history": rc.history}
-    if "optimised Fourier" in dc["assess"]:
-        progress(f"(c) design: Fourier camouflage maximising the eavesdropper's error, {dc['steps']} Adam steps")
+    hist = {"constant_history": rc.history}
+    if fourier:
+        progress(f"{tag}: Fourier camouflage maximising the eavesdropper's error, {dc['steps']} Adam steps")
+        c0 = time.process_time()
         rf = optimize(P, four, [coef0], "id_ls", steps=dc["steps"], lr=0.05, log=progress)
-        cams["optimised Fourier"], out["fourier_history"] = four(rf.best_params, True, P.t_grid(P.substeps_eval)), rf.history
+        cams["optimised Fourier"], hist["fourier_history"] = four(rf.best_params, True, P.t_grid(P.substeps_eval)), rf.history
+        cpu["optimised Fourier"] = time.process_time() - c0
+    return cams, hist, cpu
+
+
+def design_study(s, cfg, progress):
+    """Camouflage designed on the linearised grid in normalised coordinates ``S z`` (:func:`design_problem`,
+    :func:`design_camouflages`), each design assessed on the linearised model (:func:`arrl_torch.design.assess_design`)."""
+    dc = cfg["design"]
+    P, info = design_problem(s, cfg, dc)
+    cams, hist, _ = design_camouflages(P, info, dc, cfg["seed"], progress, fourier="optimised Fourier" in dc["assess"])
+    out = {k: v for k, v in info.items() if not k.startswith("_")}
+    out["constant_history"] = hist["constant_history"]
+    if "fourier_history" in hist:
+        out["fourier_history"] = hist["fourier_history"]
     for name in dc["assess"]:
         cam = cams[name]
         progress(f"(c) design: assessing '{name}'")
@@ -425,6 +462,103 @@ def design_study(s, cfg, progress):
         r.pop("_objects")
         out[name] = {k: v for k, v in r.items() if k != "identifier_freqs"}
     return out
+
+
+# ----------------------------------------------------------------------------------------------- (d) designs, nonlinear grid
+NLC_K_TOL = 1e-3        # full run: reduced-ARRL gain error (antithetic pair) on the nonlinear grid, every design
+NLC_ISS_RTOL = 1e-9     # ISS ratio max ||psi|| / (gamma ||z||) on the nonlinear trajectories, every design
+# The covert attack's energy on the nonlinear grid, pu^2 s (about 1e-3 pu rms on the AVR references over the 10 s
+# window): without camouflage its residual comes from the nonlinearity alone, second order in the attack's size
+# (energy^2 against the threshold eps * energy); at 1e-3 that residual alone crossed the threshold (measured 30.8
+# against 2.18, flagged after 2.7 s), which says nothing about the camouflage.
+NLC_ENERGY = 1e-5
+
+
+def nonlinear_camouflage_config(quick: bool) -> dict:
+    """(d): camouflage designed on the linearised grid (:func:`design_problem`, :func:`design_camouflages`) and
+    assessed on the nonlinear grid (:func:`arrl_torch.design.nonlinear.assess_nonlinear`).
+
+    The probe and the random initial state at amplitude 1e-4 (not the linear study's 1e-3): on the nonlinear grid
+    the antithetic reduced ARRL reaches the RK4 floor there (part (b)'s sweep) and stops at 3e-4. Full: the
+    design study's settings (40 s, 3 Adam steps per optimised design, the optimised Fourier design included),
+    explorations of 40 s at 5 RK4 substeps (part (b)'s), the whole 10 s attack window at 0.01 s, 200 noisy runs of
+    the chi-square test. Quick (a smoke run of a few seconds): a 2 s design problem, the best constant's seeded
+    start (no Adam step), no optimised Fourier design, 1.5 s explorations at 1 substep (150 intervals against
+    1,083 unknowns: too few to learn from, so no gain is learned and the attack, over its first 0.5 s, runs under
+    the LQR gain of the linearisation), no noise study.
+    """
+    if quick:
+        return dict(probe_amplitude=1e-4, design=dict(T=2.0, steps=0, substeps=1, substeps_eval=1, harmonics=3),
+                    fourier=False, assess=dict(n_samples=150, substeps=1, attack_dt=0.05, attack_substeps=1,
+                                               attack_horizon=0.5, single=False, n_t_bound=200, attack_energy=NLC_ENERGY,
+                                               noise_level=1e-3, n_noise_runs=0, false_alarm=0.01, learn_gain=False),
+                    K_tol=None, iss_rtol=NLC_ISS_RTOL)
+    return dict(probe_amplitude=1e-4, design=dict(T=40.0, steps=3, substeps=1, substeps_eval=5, harmonics=3),
+                fourier=True, assess=dict(n_samples=None, substeps=5, attack_dt=0.01, attack_substeps=2,
+                                          attack_horizon=None, single=True, n_t_bound=2000, attack_energy=NLC_ENERGY,
+                                          noise_level=1e-3, n_noise_runs=200, false_alarm=0.01),
+                K_tol=NLC_K_TOL, iss_rtol=NLC_ISS_RTOL)
+
+
+def nonlinear_camouflage(s, cfg, progress, nc=None):
+    """(d) The designs of :func:`design_camouflages` on the nonlinear 39-bus grid (results.json key
+    ``nonlinear_camouflage``): reduced-ARRL gain error with antithetic probes (against control.lqr on the
+    normalised linearisation), the LS eavesdropper's error, the detection of its covert attack, the ISS ratio on
+    the nonlinear trajectories. Returns the entry (with ``_objects``: tensors for the figure)."""
+    import warnings
+    from arrl_torch.design.nonlinear import ScaledPlant, assess_nonlinear
+    from arrl_torch.errors import AccuracyWarning, ConditioningWarning
+    nc = nonlinear_camouflage_config(cfg["quick"]) if nc is None else nc
+    t0, c0 = time.perf_counter(), time.process_time()
+    progress(f"(d) designs for the nonlinear grid: design problem ({nc['design']['T']:g} s, probe amplitude "
+             f"{nc['probe_amplitude']:g})")
+    P, info = design_problem(s, cfg, nc["design"], amplitude=nc["probe_amplitude"])
+    c_problem = time.process_time() - c0
+    cams, hist, cpu = design_camouflages(P, info, nc["design"], cfg["seed"], progress, fourier=nc["fourier"],
+                                         tag="(d) design")
+    c_design = time.process_time() - c0 - c_problem
+    A, B, Q, R = (M.numpy() for M in (P.A, P.B, P.Q, P.R))
+    K_ref = torch.as_tensor(control.lqr(A, B, Q, R)[0], dtype=P.A.dtype)
+    plant = ScaledPlant(s["grid"].reduced_plant(), s["scale"])
+    progress(f"(d) nonlinear grid: {len(cams)} designs, antithetic pair of {P.T_explore if nc['assess']['n_samples'] is None else nc['assess']['n_samples'] * P.dt:g} s "
+             f"explorations at {nc['assess']['substeps']} RK4 substeps")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConditioningWarning)
+        warnings.simplefilter("always", AccuracyWarning)
+        out = assess_nonlinear(plant, P, cams, seed=cfg["seed"], on_violation="flag", K_reference=K_ref,
+                               iss_rtol=nc["iss_rtol"], **nc["assess"])
+    out["learner_warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught
+                                      if issubclass(w.category, (ConditioningWarning, AccuracyWarning))})
+    out["design_problem"] = {k: v for k, v in info.items() if not k.startswith("_")}
+    out["design_histories"] = hist
+    out["config"] = nc
+    out["reference"] = "control.lqr on the normalised linearisation"
+    out["left_out"] = ([] if nc["fourier"] else ["optimised Fourier (--quick: its Adam steps cost more than the "
+                                                 "smoke run's budget)"]) + \
+        ["the game-designed Fourier camouflage and the Stackelberg secret of the Kundur study (each round retrains "
+         "a learning attacker: hundreds of explorations of the 38-state model, beyond this study's budget)"]
+    out["cpu_seconds"] = dict(design_problem=c_problem, design=c_design, design_per_optimised=cpu,
+                              assessment=out["setup"]["cpu_seconds"], total=time.process_time() - c0)
+    out["seconds"] = time.perf_counter() - t0
+    for k, r in out["designs"].items():
+        progress(f"  {k:20s} K err {plots.g(r['reduced_arrl_K_error'])}  eavesdropper {r['eavesdropper_error']:.4g}  "
+                 f"detected {r['attack_detected']} at {plots.g(r['detection_time_s'])} s  ISS ratio {r['iss_ratio']:.6f}")
+    return out
+
+
+def nonlinear_camouflage_checks(nl) -> list:
+    """Acceptance rows of (d): the ISS bound on the nonlinear trajectories (always) and, when the configuration
+    learns (the full run), the reduced-ARRL gain error of every design below ``K_tol``."""
+    rows = []
+    ratios = [r["iss_ratio"] for r in nl["designs"].values()]
+    rows.append(("nonlinear_camouflage_iss", "designs on the nonlinear grid: largest ||psi|| / (gamma ||z||) - 1",
+                 max(ratios) - 1.0, nl["config"]["iss_rtol"]))
+    if nl["config"]["K_tol"] is not None:
+        errs = [r["reduced_arrl_K_error"] for r in nl["designs"].values()]
+        rows.append(("nonlinear_camouflage_gain", "designs on the nonlinear grid: largest reduced-ARRL gain error "
+                     "(antithetic pair; None: a design's learner stopped)",
+                     None if any(e is None for e in errs) else max(errs), nl["config"]["K_tol"]))
+    return rows
 
 
 # ----------------------------------------------------------------------------------------------- acceptance, report
@@ -448,6 +582,8 @@ def acceptance(r, cfg) -> dict:
              ("arrl_detected", "camouflaged (ARRL) attack detected", att["arrl"]["detected"], True),
              ("attack_free_not_flagged", "attack-free run flagged", any(att[d]["attack_free_flagged"] for d in att),
               False)]
+    if r.get("nonlinear_camouflage"):
+        rows += nonlinear_camouflage_checks(r["nonlinear_camouflage"])
     out = {}
     for key, label, v, b in rows:
         ok = v is b if isinstance(b, bool) else (v is not None and v <= b)
@@ -520,6 +656,9 @@ def study(args, cfg, run, progress):
     res["nonlinear"] = cached(keep, "nonlinear", args.resume, lambda: nonlinear_learning(s, cfg, progress)) \
         if cfg["nonlinear_amplitudes"] else None
     res["design"] = cached(keep, "design", args.resume, lambda: design_study(s, cfg, progress)) if cfg["design"] else None
+    res["nonlinear_camouflage"] = cached(keep, "nonlinear_camouflage", args.resume,
+                                         lambda: nonlinear_camouflage(s, cfg, progress))
+    nlc_objs = res["nonlinear_camouflage"].pop("_objects")
     progress("figures")
     open_modes = grid.modes(A, state_names=names)
     table = [(b["vm"], b["va_deg"]) for b in grid.case["buses"]]
@@ -540,6 +679,7 @@ def study(args, cfg, run, progress):
     if res["design"]:
         res["figures"].append(plots.fig_design(run, {k: v for k, v in res["design"].items()
                                                      if isinstance(v, dict) and "covert_damage" in v}))
+    res["figures"].append(plots.fig_nonlinear_camouflage(run, res["nonlinear_camouflage"], nlc_objs))
     res["runtime_s"], res["resumed_parts"], res["part_times_s"] = progress.elapsed(), RESUMED, TIMINGS
     res["runtime_s_including_resumed_parts"] = res["runtime_s"] + sum(TIMINGS[k] for k in RESUMED)
     res["peak_memory_mb"] = peak_memory_mb()

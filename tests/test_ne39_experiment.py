@@ -19,9 +19,9 @@ N_STATES, N_INPUTS, UNKNOWNS = 38, 9, 38 * 39 // 2 + 38 * 9
 
 REQUIRED = ["A", "B", "Q", "R", "x_eq", "power_flow", "modes", "K_model_based", "K_alg1", "K_arrl", "rel_error_alg1",
             "rel_error_arrl", "cond", "rank", "exploration_s", "nominal", "arrl", "runtime_s", "provenance",
-            "acceptance_checks", "peak_memory_mb"]
+            "acceptance_checks", "peak_memory_mb", "nonlinear_camouflage"]
 FIGURES = ["ne39_power_flow.png", "ne39_modes.png", "ne39_mode_shapes.png", "ne39_K_convergence.png",
-           "ne39_attack_freq.png", "ne39_residual_detector.png"]
+           "ne39_attack_freq.png", "ne39_residual_detector.png", "ne39_nonlinear_camouflage.png"]
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +82,28 @@ def test_lemma1_and_detection(quick_run):
     assert r["arrl"]["residual_energy"] > 1e-6 * r["arrl"]["hidden_energy"]
     assert r["arrl"]["detected"] and not r["nominal"]["detected"]
     assert r["nominal"]["attacker_id_error"] < 1e-10 < 1e-3 < r["arrl"]["attacker_id_error"]
+
+
+def test_designs_on_the_nonlinear_grid(quick_run):
+    """(d): the paper's and the best constant camouflage on the nonlinear grid, in the --quick smoke configuration
+    (no gain learned: 150 intervals for 1,083 unknowns; the attack under the LQR gain)."""
+    out, _, r = quick_run
+    nl = r["nonlinear_camouflage"]
+    assert list(nl["designs"]) == ["none", "paper f(t) 0.3 K0", "best constant"]
+    gamma = nl["setup"]["gamma"]
+    assert gamma == pytest.approx(nl["design_problem"]["gamma"], rel=1e-15)
+    for name, row in nl["designs"].items():
+        assert row["iss_respected"] and row["iss_ratio"] <= 1 + 1e-9
+        assert row["iss_margin"] == pytest.approx(1 - row["iss_ratio"], abs=1e-15)
+        assert row["sup_norm_F"] <= gamma * (1 + 1e-9)
+        assert row["reduced_arrl_K_error"] is None and row["gain_learned"] is False
+        assert row["attack_detected"] in (True, False) and row["residual_energy"] >= 0
+    # the best constant is normalised exactly to the budget; the pair's eavesdropper sees the linearisation
+    # without camouflage (the quadratic bias cancels) and A + B F0 with the constant
+    assert nl["designs"]["best constant"]["sup_norm_F"] == pytest.approx(gamma, rel=1e-9)
+    assert nl["designs"]["none"]["eavesdropper_error"] < 1e-4 < 1e-2 < nl["designs"]["best constant"]["eavesdropper_error"]
+    assert nl["designs"]["none"]["iss_ratio"] == 0.0
+    assert r["acceptance_checks"]["nonlinear_camouflage_iss"]["passed"]
+    assert "nonlinear_camouflage_gain" not in r["acceptance_checks"]     # --quick learns nothing: not claimed
+    text = (out / "report.md").read_text()
+    assert "## Designed camouflage on the nonlinear grid" in text and "| best constant |" in text
