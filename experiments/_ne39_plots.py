@@ -388,8 +388,12 @@ def fig_nonlinear_camouflage(out, nl: dict, objs: dict):
                                ha="center", va="bottom", fontsize=7, rotation=90)
     if nl["config"].get("K_tol") is not None:
         ax[0].axhline(nl["config"]["K_tol"], color="k", ls="--", lw=0.8, label=f"tolerance {nl['config']['K_tol']:g}")
-    if any(rows[d]["reduced_arrl_K_error"] is not None for d in names):
+    kv = [rows[d][k] for d in names for k in ("reduced_arrl_K_error", "reduced_arrl_K_error_single")
+          if rows[d].get(k) is not None]
+    if kv:
         ax[0].set_yscale("log")
+        top = max(kv + [nl["config"].get("K_tol") or 0.0])
+        ax[0].set_ylim(min(kv) / 5, top * 30)              # room for the legend and the annotations
     else:
         ax[0].set_ylim(0, 1)
     if not learned:
@@ -407,6 +411,10 @@ def fig_nonlinear_camouflage(out, nl: dict, objs: dict):
         ax[1].bar(xs + (k - 0.5) * w, [np.nan if z is None else max(z, 1e-16) for z in v], w, label=lab,
                   color=f"C{k + 2}")
     ax[1].set_yscale("log")
+    ev = [rows[d][k] for d in names for k in ("eavesdropper_error", "eavesdropper_error_single")
+          if rows[d].get(k) is not None and rows[d][k] > 0]
+    if ev:
+        ax[1].set_ylim(min(ev) / 5, max(ev) * 100)
     ax[1].set(ylabel=r"LS eavesdropper error $\|\tilde A - A\|_F / \|A\|_F$ (-)", title="the eavesdropper's model error")
     ax[1].legend(fontsize=6.5, loc="upper left")
     att = (objs or {}).get("attack") or {}
@@ -419,8 +427,9 @@ def fig_nonlinear_camouflage(out, nl: dict, objs: dict):
                       label=rf"threshold $\varepsilon E_a$ = {att['threshold']:.3g}")
         ax[2].legend(fontsize=6.5, loc="lower right")
     else:
-        ax[2].text(0.5, 0.5, "no attack run:\nno design's learner produced a gain\n(this configuration's data are "
-                   "too short)", ha="center", va="center", transform=ax[2].transAxes, fontsize=8)
+        msg = ("attack traces not at hand\n(figure redrawn without the run's tensors)" if objs is None else
+               "no attack run:\nno design's learner produced a gain")
+        ax[2].text(0.5, 0.5, msg, ha="center", va="center", transform=ax[2].transAxes, fontsize=8)
     ax[2].set(xlabel="time since the attack start (s)",
               ylabel=r"residual energy $\int_0^t \|r\|_2^2\,d\tau$ (normalised units$^2$ s)",
               title=f"covert attack on the nonlinear grid\n(attack energy {nl['setup']['attack_energy']:g} pu$^2$ s"

@@ -533,10 +533,13 @@ def nonlinear_camouflage(s, cfg, progress, nc=None):
     out["design_histories"] = hist
     out["config"] = nc
     out["reference"] = "control.lqr on the normalised linearisation"
-    out["left_out"] = ([] if nc["fourier"] else ["optimised Fourier (--quick: its Adam steps cost more than the "
-                                                 "smoke run's budget)"]) + \
-        ["the game-designed Fourier camouflage and the Stackelberg secret of the Kundur study (each round retrains "
-         "a learning attacker: hundreds of explorations of the 38-state model, beyond this study's budget)"]
+    steps = max(nc["design"]["steps"], 1)
+    per_step = ", ".join(f"{k} {v / steps:.1f} s" for k, v in cpu.items()) if nc["design"]["steps"] else "not measured"
+    out["left_out"] = ([] if nc["fourier"] else ["the optimised Fourier design (this configuration's budget)"]) + \
+        [f"the game-designed camouflage and the Stackelberg secret of the Kundur study: not run (each optimised "
+         f"design's CPU per Adam step here: {per_step}; every game round adds retraining the camouflage-aware "
+         "identifier, 503 unknowns per state, and the attack; the Stackelberg game a certified best response per "
+         "round)"]
     out["cpu_seconds"] = dict(design_problem=c_problem, design=c_design, design_per_optimised=cpu,
                               assessment=out["setup"]["cpu_seconds"], total=time.process_time() - c0)
     out["seconds"] = time.perf_counter() - t0
