@@ -454,7 +454,9 @@ def report_nonlinear_camouflage(nl) -> list:
     if not nl:
         return []
     s, c, dp, rows = nl["setup"], nl["config"], nl["design_problem"], nl["designs"]
-    cpu = nl["cpu_seconds"]
+    cpu, learned = nl["cpu_seconds"], s.get("gain_learned", True)
+    gain = lambda r, k: ("not learned" if not learned else  # noqa: E731
+                         g(r.get(f"reduced_arrl_K_error{k}")) if r.get(f"reduced_arrl_failure{k}") is None else "failed")
     L = ["", "## Designed camouflage on the nonlinear grid", "",
          f"Designs made on the linearised grid in normalised coordinates (`design_problem`: {c['design']['T']:g} s "
          f"exploration, probe and initial state at amplitude {c['probe_amplitude']:g}, gamma = {dp['gamma']:.4g}; "
@@ -463,7 +465,9 @@ def report_nonlinear_camouflage(nl) -> list:
          f"nonlinear grid (`arrl_torch.design.nonlinear.assess_nonlinear`, the grid in the same normalised "
          f"coordinates): an antithetic pair of {s['exploration_s']:g} s explorations (+u0 from x0, -u0 from -x0) at "
          f"{s['substeps']} RK4 substeps per {s['dt']:g} s; gain errors against {nl['reference']}. The eavesdropper's "
-         f"Lemma-1 attack (energy {s['attack_energy']:g}) runs from the equilibrium under the learned gain for "
+         f"Lemma-1 attack (energy {s['attack_energy']:g} pu^2 s) runs from the equilibrium under "
+         + ("the learned gain" if learned else "the LQR gain of the linearisation (no gain learned in this "
+            "configuration: too few intervals for the 1,083 unknowns)") + f" for "
          f"{s['attack_horizon']:g} s and is flagged once its residual energy exceeds eps x energy = "
          f"{s['detector_threshold']:.3g}"
          + (f"; P(detect) / false alarm: the chi-square test of the designer's model over {s['n_noise_runs']} noisy "
@@ -471,8 +475,7 @@ def report_nonlinear_camouflage(nl) -> list:
          "both runs (<= 1: the bound holds; margin = 1 - ratio).", ""]
     L += md_table(["design", "K err (pair)", "K err (single)", "eavesdropper err (pair / single)", "detected",
                    "detection time (s)", "residual energy", "P(detect)", "false alarm", "ISS ratio", "ISS margin"],
-                  [[d, g(r["reduced_arrl_K_error"]) if r["reduced_arrl_failure"] is None else "failed",
-                    g(r.get("reduced_arrl_K_error_single")) if r.get("reduced_arrl_failure_single") is None else "failed",
+                  [[d, gain(r, ""), gain(r, "_single"),
                     f"{g(r['eavesdropper_error'], '.4g')} / {g(r.get('eavesdropper_error_single'), '.4g')}",
                     "n/a" if r["attack_detected"] is None else ("yes" if r["attack_detected"] else "no"),
                     g(r["detection_time_s"]), g(r.get("residual_energy")), g(r.get("detection_probability")),
