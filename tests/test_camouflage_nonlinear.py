@@ -10,6 +10,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiment
 import camouflage_design as cd  # noqa: E402
 from _camouflage_report import _nonlinear_section  # noqa: E402
 
+from arrl_torch import ParameterError  # noqa: E402
 from arrl_torch.design.stackelberg import secret_builder  # noqa: E402
 
 DT = dict(dtype=torch.float64)
@@ -73,6 +74,8 @@ def test_stackelberg_draw_on_the_nonlinear_grid(study):
     by_hand = secret.scale * (secret.C[0] + H)
     assert torch.allclose(cams["stackelberg"].grid_values(t), by_hand, rtol=1e-13, atol=0)
     assert torch.allclose(torch.stack([cams["stackelberg"](tk) for tk in t]), by_hand, rtol=1e-13, atol=0)
+    with pytest.raises(ParameterError, match="draw index"):
+        secret.draw(secret.N)
     r = nl["designs"]["stackelberg"]
     assert r["sup_norm_F"] <= P.gamma * (1 + 1e-9) and r["iss_respected"]
     # ||psi|| / (gamma ||z||) at the sample times of the +u0 run (psi = F(t) z): below the stage maximum reported
