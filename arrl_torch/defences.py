@@ -167,14 +167,24 @@ class MovingTargetDetector(ResidualChi2Detector):
         xh = rec.y.new_zeros(runs, p)
         P = rec.y.new_zeros(runs, p, p)
         eye_q = torch.eye(secret.Ca.shape[-2], dtype=rec.y.dtype, device=rec.y.device)
+        noise_q = self.sigma_aux ** 2 * eye_q
         g_aux = []
+        # Per-step loop: what depends only on the segment (the secret is held for ``hold`` steps) is formed once
+        # per segment, the per-step measurements come from one unbind each.
+        ya_k, y_k = rec.ya.unsqueeze(-1).unbind(1), rec.y.unsqueeze(-1).unbind(1)
+        xh = xh.unsqueeze(-1)
+        j_seg = -1
         for k in range(T1):
-            Aa, Ma, Ca = secret.at(k)
-            rho = rec.ya[:, k] - (Ca @ xh.unsqueeze(-1)).squeeze(-1)
-            S = Ca @ P @ Ca.transpose(-1, -2) + self.sigma_aux ** 2 * eye_q
-            g_aux.append((rho.unsqueeze(-2) @ torch.linalg.solve(S, rho.unsqueeze(-1))).reshape(runs))
-            xh = (Aa @ xh.unsqueeze(-1)).squeeze(-1) + (Ma @ rec.y[:, k].unsqueeze(-1)).squeeze(-1)
-            P = Aa @ P @ Aa.transpose(-1, -2) + Ma @ (s2 * Ma.transpose(-1, -2))
+            j = min(k // secret.hold, secret.Aa.shape[-3] - 1)
+            if j != j_seg:
+                Aa, Ma, Ca = secret.at(k)
+                CaT, AaT, MsM = Ca.transpose(-1, -2), Aa.transpose(-1, -2), Ma @ (s2 * Ma.transpose(-1, -2))
+                j_seg = j
+            rho = ya_k[k] - Ca @ xh
+            S = Ca @ P @ CaT + noise_q
+            g_aux.append((rho.mT @ torch.linalg.solve(S, rho)).reshape(runs))
+            xh = Aa @ xh + Ma @ y_k[k]
+            P = Aa @ P @ AaT + MsM
         g = g_plant + torch.stack(g_aux, 1)
         return {"chi2": _windowed(g, self.window)}
 

@@ -230,6 +230,7 @@ def simulate_operation(Ad, Bd, K, x_start, n_steps: int, *, dt: float, t_start: 
         runs = max(runs, x_start.shape[0])
     zeros_n = torch.zeros(runs, T + 1, n, dtype=dtype, device=device)
     v = zeros_n if noise is None else as_tensor(noise, "noise", dtype=dtype, device=device).expand(runs, T + 1, n)
+    w_given = w is not None
     w = torch.zeros(runs, T, m, dtype=dtype, device=device) if w is None else \
         as_tensor(w, "w", dtype=dtype, device=device).expand(runs, T, m)
     zeta = torch.zeros(runs, T, m, dtype=dtype, device=device)
@@ -256,14 +257,25 @@ def simulate_operation(Ad, Bd, K, x_start, n_steps: int, *, dt: float, t_start: 
             as_tensor(aux_noise, "aux_noise", dtype=dtype, device=device).expand(runs, T + 1, q)
     xs, ys, us, xts, yas, xas = [], [], [], [], [], []
     mv = lambda M, z: (M @ z.unsqueeze(-1)).squeeze(-1)           # noqa: E731  (batched matrix-vector)
+    # The loop is per step, so every tensor op counts: the transposes are taken once, the per-step slices come
+    # from one unbind, and the plant input skips the additions of inputs that are zero by construction (no
+    # watermark, no attack: adding exact zeros changes no bit of the result).
+    KT, AdT, BdT = K.T, Ad.T, Bd.T
+    covert = isinstance(attack, CovertAttack)
+    if covert:
+        AtT, BtT = attack.Ad_tilde.T, attack.Bd_tilde.T
+    v_k = v.unbind(1)
+    w_k = w.unbind(1) if w_given else None
+    zeta_k = zeta.unbind(1) if attack is not None else None
+    p_k = process_noise.unbind(1) if process_noise is not None else None
     for k in range(T + 1):
-        y = x + v[:, k]
+        y = x + v_k[k]
         ya = None
         if aux is not None:
             Aa, Ma, Ca = aux.at(k)
             ya = mv(Ca, xa) + va[:, k]
         if k >= k_a:
-            if isinstance(attack, CovertAttack):
+            if covert:
                 y = y - xt
             else:                                               # replay: the recorded sensors
                 j = attack.record_start + (k - k_a)
@@ -278,13 +290,18 @@ def simulate_operation(Ad, Bd, K, x_start, n_steps: int, *, dt: float, t_start: 
             xas.append(xa)
         if k == T:
             break
-        u = -(y @ K.T)
+        u = -(y @ KT)
         us.append(u)
-        x_next = x @ Ad.T + (u + w[:, k] + zeta[:, k]) @ Bd.T
-        if process_noise is not None:
-            x_next = x_next + process_noise[:, k]
-        if isinstance(attack, CovertAttack) and k >= k_a:
-            xt = xt @ attack.Ad_tilde.T + zeta[:, k] @ attack.Bd_tilde.T
+        b = u
+        if w_k is not None:
+            b = b + w_k[k]
+        if zeta_k is not None:
+            b = b + zeta_k[k]
+        x_next = x @ AdT + b @ BdT
+        if p_k is not None:
+            x_next = x_next + p_k[k]
+        if covert and k >= k_a:
+            xt = xt @ AtT + zeta_k[k] @ BtT
         if aux is not None:
             xa = mv(Aa, xa) + mv(Ma, x)
         x = x_next
