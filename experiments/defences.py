@@ -13,7 +13,8 @@ by the reduced ARRL on the camouflaged exploration (``arrl``: the paper's camouf
 grid). The eavesdropper fits ``(A~, B~)`` to the recorded exploration. Operation is sampled at 0.01 s with
 zero-order hold (arrl_torch.operation); the sensors carry white noise of ``--noise-level`` times each
 state's exploration RMS. Attacks start at ``T_attack`` (consensus 10 s, Kundur 20 s) and last to ``T_end``
-(14 s, 30 s); the replay attacker records the sensors over the same length just before ``T_attack``.
+(14 s, 30 s; ``--quick``: consensus 6-8 s); the replay attacker records the sensors over the same length just
+before ``T_attack``.
 Detectors: windowed chi-square (``--window`` samples), thresholds at a 1 % per-run false-alarm rate from
 attack-free calibration runs; detection counts alarms from ``T_attack``. Every (system, defence, attack)
 cell is a Monte Carlo over sensor-noise draws and secret draws through arrl_torch.sweep.
@@ -55,6 +56,9 @@ SYSTEMS = ("consensus", "kundur")
 DEFENCES = ("none", "arrl", "watermarking", "mtd")
 ATTACKS = ("covert", "replay", "stealthy")
 TIMELINE = {"consensus": dict(T_attack=10.0, T_end=14.0), "kundur": dict(T_attack=20.0, T_end=30.0)}
+# --quick (a smoke run): half the operation on consensus (attack 6-8 s; the replay records 4-6 s), so the
+# per-step operation loop and the detectors run 600 steps a cell instead of 1,200. Kundur as in the full run.
+TIMELINE_QUICK = {"consensus": dict(T_attack=6.0, T_end=8.0), "kundur": TIMELINE["kundur"]}
 CE_RTOL = 1e-8               # acceptance: certainty-equivalent K against control.lqr, noise-free data
 REPLAY_DETECTION = 0.95      # acceptance: watermarking detects the replay on consensus at 1 % false alarms
 CE_NOISE_LEVELS = (1e-4, 1e-3, 1e-2)
@@ -78,7 +82,10 @@ def parse_args(argv=None):
 
 def config_for(args) -> dict:
     q = bool(args.quick)
-    return dict(quick=q, seed=args.seed, noise_level=args.noise_level, false_alarm=args.false_alarm,
+    # The quick timeline is a config entry of its own; the full run's config has none (its JSON, which seeds
+    # the sweep's cells, stays as it was) and uses TIMELINE.
+    return dict(**(dict(timeline=TIMELINE_QUICK) if q else {}),
+                quick=q, seed=args.seed, noise_level=args.noise_level, false_alarm=args.false_alarm,
                 window=args.window, watermark_ratio=args.watermark_ratio, process_noise=args.process_noise,
                 systems=list(args.systems) if args.systems else (["consensus"] if q else list(SYSTEMS)),
                 calibration_runs=100 if q else 1000, test_runs=40 if q else 400,
@@ -86,6 +93,11 @@ def config_for(args) -> dict:
                 n_harmonics=3,
                 mtd=dict(n_aux=4, rho=0.9, coupling=1.0, hold=10),
                 ce_draws=10 if q else 50, ce_levels=list(CE_NOISE_LEVELS[1:2] if q else CE_NOISE_LEVELS))
+
+
+def timeline(cfg: dict, system_name: str) -> dict:
+    """``{"T_attack", "T_end"}`` of one system: the config's own timeline (--quick) or TIMELINE."""
+    return cfg.get("timeline", TIMELINE)[system_name]
 
 
 # ----------------------------------------------------------------------------------------------- systems
@@ -142,7 +154,7 @@ def setup(system_name: str, config: str) -> dict:
             ce=learn_certainty_equivalent(data, Q, R), x_rms=_rms(traj.x))
     S["designs"] = designs
     S["t_start"] = t_start
-    tl = TIMELINE[system_name]
+    tl = timeline(cfg, system_name)
     S["n_steps"] = int(round((tl["T_end"] - t_start) / dt))
     S["k_attack"] = int(round((tl["T_attack"] - t_start) / dt))
     S["record_start"] = S["k_attack"] - (S["n_steps"] + 1 - S["k_attack"])
@@ -231,7 +243,7 @@ def cell(params: dict, seed: int) -> dict:
     rec_att = sim(sec, v, attack)
     stats_free = det.statistics(rec_free, sec["secret"])
     stats_att = det.statistics(rec_att, sec["secret"])
-    T_attack = TIMELINE[params["system"]]["T_attack"]
+    T_attack = timeline(cfg, params["system"])["T_attack"]
     out = {}
     for key in stats_att:
         pd, delay = _detect(t, stats_att[key], thr[key], T_attack)
@@ -246,7 +258,7 @@ def cell(params: dict, seed: int) -> dict:
     J_def = rec_free.cost(S["Q"], S["R"])
     out["extra_cost_operation"] = float((J_def / J_base - 1).mean())
     # the attack's damage: extra state cost sum x'Qx dt over the attack window, attacked minus attack-free
-    w_att = (T_attack, TIMELINE[params["system"]]["T_end"] + 1.0)
+    w_att = (T_attack, timeline(cfg, params["system"])["T_end"] + 1.0)
     J_sa = rec_att.cost(S["Q"], torch.zeros_like(S["R"]), w_att)
     J_sf = rec_free.cost(S["Q"], torch.zeros_like(S["R"]), w_att)
     out["attack_damage"] = float((J_sa - J_sf).median())
@@ -438,8 +450,8 @@ def main(argv=None):
         Sx = setup(name, config)
         res["systems"][name] = dict(attack_energy=Sx["attack_energy"],
                                     residual_energy_budget=Sx["residual_energy_budget"],
-                                    sigma=Sx["sigma"], T_attack=TIMELINE[name]["T_attack"],
-                                    T_end=TIMELINE[name]["T_end"], t_start=Sx["t_start"],
+                                    sigma=Sx["sigma"], T_attack=timeline(cfg, name)["T_attack"],
+                                    T_end=timeline(cfg, name)["T_end"], t_start=Sx["t_start"],
                                     ce_rel_error={d: rel_k(Sx, d) for d in Sx["designs"]})
     res["ce_vs_adp"] = ce_vs_adp(cfg, progress)
     res["figures"] = [figure(out, rows)]
