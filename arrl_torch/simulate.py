@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 import torch
+from torch import _VF
 
 from ._checks import (ShapeError, _batch_indices, as_matrix, as_tensor, check_count, check_finite, check_increasing,
                       check_plant, check_scalar)
@@ -554,9 +555,13 @@ class _SinesOnGrid:
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``M v`` over broadcast batch dims, ``(..., a, b) x (..., b) -> (..., a)``, as one contraction (a matmul
-    would first expand an unbatched ``M`` to the batch of ``v``)."""
-    return torch.einsum("...ij,...j->...i", M, v)
+    """``M v`` over broadcast batch dims, ``(..., a, b) x (..., b) -> (..., a)``. An unbatched ``M`` is one
+    matmul ``v M'`` (no copy of ``M`` per batch element); a batched one is one contraction. Both run in the
+    per-stage loop of :func:`_simulate_stages`, where ``torch.einsum``'s Python wrapper costs as much as the
+    product, so the contraction calls the kernel directly."""
+    if M.dim() == 2:
+        return v @ M.mT
+    return _VF.einsum("...ij,...j->...i", (M, v))
 
 
 def _affine_rk4_maps(M0, Mh, M1, b0, bh, b1, h: float):
