@@ -18,7 +18,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from _common import atomic_path, pyplot
 
-__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
+__all__ = ["style", "tight_layout", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
            "mark_events", "integer_axis", "positive", "convergence", "detector_panels"]
 
 DESIGN_COLORS = {"nominal": "C0", "arrl": "C3"}
@@ -42,6 +42,18 @@ def style():
     return plt
 
 
+def tight_layout(fig) -> None:
+    """``fig.tight_layout()``, leaving the figure without a layout engine.
+
+    ``Figure.tight_layout`` leaves a placeholder engine behind, and ``savefig`` then lays the figure out once
+    more before drawing it (a full draw pass that only a real engine needs): a quarter of the time of saving a
+    figure. Removing the placeholder writes the same pixels (the same PNG bytes)."""
+    fig.tight_layout()
+    rc = pyplot().rcParams
+    if not (rc["figure.autolayout"] or rc["figure.constrained_layout.use"]):
+        fig.set_layout_engine(None)       # None only means "no engine" when neither rc layout is switched on
+
+
 class Figures:
     """Creates and saves the figures of one study into ``out_dir``; ``captions`` lists them in order."""
 
@@ -54,7 +66,7 @@ class Figures:
         return self.plt.subplots(*args, **kw)
 
     def save(self, fig, name: str, caption: str) -> str:
-        fig.tight_layout()
+        tight_layout(fig)
         with atomic_path(self.out / name) as tmp:
             fig.savefig(tmp, format="png", **PNG_OPTIONS)
         self.plt.close(fig)

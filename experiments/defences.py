@@ -38,7 +38,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, check, make_parser, prepare_out, provenance, pyplot, run, set_threads,  # noqa: E402
                      write_json, write_text)
-from _plots import PNG_OPTIONS  # noqa: E402
+from _plots import PNG_OPTIONS, tight_layout  # noqa: E402
 
 from arrl_torch import (ArrlError, ScalarCamouflage, SumOfSines, consensus_network, interval_data, learn,  # noqa: E402
                         learn_certainty_equivalent, paper_camouflage, paper_gamma, simulate)
@@ -389,7 +389,7 @@ def figure(out, rows):
         ax.grid(alpha=0.3)
     axes[0][-1].legend(title="star: mean over attacks\no covert, s replay, ^ stealthy", fontsize=7,
                        title_fontsize=7, loc="lower right")
-    fig.tight_layout()
+    tight_layout(fig)
     path = out / "detection_vs_cost.png"
     fig.savefig(path, dpi=120, **PNG_OPTIONS)
     plt.close(fig)
