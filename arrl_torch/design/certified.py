@@ -30,13 +30,15 @@ is what an optimal use of the budget adds.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Optional
 
 import torch
 
-from ..attacks import attack_gramians, covert_damage
+from ..attacks import CovertDamage, attack_gramians, covert_damage
 from ..errors import InfeasibleDesignError, ParameterError, ShapeError
 from ..linalg import lqr
 from ..signals import Camouflage, NormalizedCamouflage, schatten_norm, smooth_max
@@ -404,12 +406,14 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
         labels.append("warm")
         stack = torch.cat([stack, init.detach().reshape(1, na, P.m, P.n)])
     with torch.no_grad():
-        vals, _, _ = expected_covert_damage(P, E, stack, attack_dt=attack_dt, apparent=At)   # (k, a)
+        vals, cd_c, gr_c = expected_covert_damage(P, E, stack, attack_dt=attack_dt, apparent=At)   # (k, a)
+        gr_c = SimpleNamespace(H_D=gr_c.H_D, H_r=gr_c.H_r)                  # the forms only (not the responses)
     best_idx = vals.argmax(0)                                                 # (a,)
     best_v = vals.gather(0, best_idx[None])[0]
     best_g = stack[best_idx, torch.arange(na, device=stack.device)]                                # (a, m, n)
     cand_vals = {k: float(v.mean()) for k, v in zip(labels, vals)}
     hist = [float(best_v.mean())]
+    ascended = False                                       # some Adam step beat the best candidate guess
     if steps and E.shape[0] > 1:
         g = best_g.clone().requires_grad_(True)
         opt = torch.optim.Adam([g], lr=lr)
@@ -417,6 +421,7 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
             v, _, _ = expected_covert_damage(P, E, g, attack_dt=attack_dt, apparent=At)
             vd = v.detach()
             better = vd > best_v
+            ascended = ascended or bool(better.any())
             best_g = torch.where(better[:, None, None], g.detach(), best_g)
             gain = float((vd - best_v).clamp_min(0).mean())
             best_v = torch.maximum(best_v, vd)
@@ -429,7 +434,15 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
                 break
             opt.step()
     with torch.no_grad():
-        v, cd, gr = expected_covert_damage(P, E, best_g, attack_dt=attack_dt, apparent=At)
+        if ascended:
+            v, cd, gr = expected_covert_damage(P, E, best_g, attack_dt=attack_dt, apparent=At)
+        else:                      # the best guess is a candidate: its forms are computed already, (k, a, ...) -> (a, ...)
+            ar = torch.arange(na, device=best_idx.device)
+            pick = lambda z: z[best_idx, ar]                                  # noqa: E731
+            v = best_v
+            cd = CovertDamage(*(pick(getattr(cd_c, f.name)) for f in dataclasses.fields(CovertDamage)))
+            gr = SimpleNamespace(H_D=pick(gr_c.H_D), H_r=pick(gr_c.H_r))
+        del cd_c, gr_c
         lower = float(_lower_bound(P, cd, gr).mean())
         lam_r = torch.linalg.matrix_norm(gr.H_r, ord=2)
         resolved = bool((torch.isfinite(lam_r) & (P.eps >= RESOLVE_RTOL * lam_r)).all())
