@@ -12,7 +12,7 @@ import pathlib
 import numpy as np
 
 from _common import atomic_path, pyplot, write_text
-from _plots import PNG_OPTIONS
+from _plots import PNG_OPTIONS, tight
 
 __all__ = ["fig_power_flow", "fig_modes", "fig_mode_shapes", "fig_convergence", "fig_attack", "fig_residual",
            "fig_sweep", "fig_design", "g", "md_table", "write_report"]
@@ -34,7 +34,7 @@ def md_table(header, rows) -> list:
 
 def _save(fig, out, name):
     plt = pyplot()
-    fig.tight_layout()
+    tight(fig)
     if hasattr(out, "savefig"):                   # a RunFolder: atomic, and listed in its COMPLETE marker
         out.savefig(fig, name, dpi=130, **PNG_OPTIONS)
     else:

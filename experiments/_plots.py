@@ -18,7 +18,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from _common import atomic_path, pyplot
 
-__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
+__all__ = ["style", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers", "tight",
            "mark_events", "integer_axis", "positive", "convergence", "detector_panels"]
 
 DESIGN_COLORS = {"nominal": "C0", "arrl": "C3"}
@@ -30,6 +30,15 @@ MAX_POINTS = 2000
 # savefig options of every PNG: zlib level 1 instead of 6 writes the same pixels about 30 % faster (files about
 # 20 % larger; PNG is lossless at every level).
 PNG_OPTIONS = {"pil_kwargs": {"compress_level": 1}}
+
+
+def tight(fig, **kw):
+    """``fig.tight_layout(**kw)``, then no layout engine on ``fig``: ``tight_layout`` leaves a placeholder engine
+    behind, for which ``savefig`` draws the whole figure once more (without rendering) before the real draw; the
+    layout is final here, so that extra pass only costs time (the saved pixels are the same)."""
+    fig.tight_layout(**kw)
+    fig.set_layout_engine(None)
+    return fig
 
 
 def style():
@@ -54,7 +63,7 @@ class Figures:
         return self.plt.subplots(*args, **kw)
 
     def save(self, fig, name: str, caption: str) -> str:
-        fig.tight_layout()
+        tight(fig)
         with atomic_path(self.out / name) as tmp:
             fig.savefig(tmp, format="png", **PNG_OPTIONS)
         self.plt.close(fig)
