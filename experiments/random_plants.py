@@ -54,7 +54,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import pyplot  # noqa: E402
-from _plots import PNG_OPTIONS  # noqa: E402
+from _plots import PNG_OPTIONS, tight  # noqa: E402
 
 from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSystem, ShapeError, SumOfSines,  # noqa: E402
                         interval_data, learn, learn_certainty_equivalent, lqr, paper_gamma, simulate)
@@ -348,7 +348,7 @@ def plot_error_vs_size(rows, path_fn):
         ax.set_ylabel("relative gain error ||K - K*||_F / ||K*||_F")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    tight(fig)
     return fig
 
 
@@ -374,7 +374,7 @@ def plot_error_vs_cond(rows):
     ax.set_ylabel("relative gain error ||K - K*||_F / ||K*||_F")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    tight(fig)
     return fig
 
 
@@ -399,7 +399,7 @@ def plot_time_vs_n(rows):
     ax.set_ylabel("wall time per cell (s, one thread)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
+    tight(fig)
     return fig
 
 
