@@ -15,6 +15,7 @@ import pathlib
 import statistics
 
 from _common import check, pyplot
+from _plots import tight_layout
 
 from arrl_torch.sweep import Grid, Sweep, make_backend, run_sweep, write_table
 
@@ -66,7 +67,7 @@ def plot(summary: dict, designs, system: str, path: pathlib.Path) -> str:
     ax.set_title(f"{system}: covert damage vs budget (median, range over seeds)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    tight_layout(fig)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return (f"Covert damage of the trained learning attacker against each design, median over the seeds with "
