@@ -14,8 +14,8 @@ from arrl_torch import LinearSystem
 from arrl_torch.design import DesignProblem
 from arrl_torch.design.certified import (SUPPORT_GROWTH, abscissa_cap, certified_damage, shrink_support, sign_secret,
                                          support_abscissa)
-from arrl_torch.design.stackelberg import (ARMIJO_C, _min_norm_subgradient, _simplex_qp, play_stackelberg,
-                                           secret_builder)
+from arrl_torch.design.stackelberg import (ARMIJO_C, _bundle_direction, _min_norm_subgradient, _simplex_qp,
+                                           _support_normal, play_stackelberg, secret_builder)
 from arrl_torch.errors import InfeasibleDesignError, ParameterError
 from arrl_torch.signals import SumOfSines
 from arrl_torch.systems.random import random_stable_matrices, random_unstable_matrices
@@ -95,6 +95,52 @@ def test_simplex_qp_against_slsqp(seed):
         assert lam[gi].sum() == pytest.approx(1.0, abs=1e-12) and (lam[gi] >= 0).all()
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_simplex_qp_with_a_cone_against_slsqp(seed):
+    """A simplex and a non-negative multiplier (the bundle with the support's outward normal)."""
+    g = np.random.default_rng(seed)
+    A = g.standard_normal((4, 6))
+    lam = _simplex_qp(torch.tensor(A @ A.T), torch.zeros(4, **DT64), [[0, 1, 2]], iters=20000, cone=(3,)).numpy()
+    cons = [{"type": "eq", "fun": lambda x: x[:3].sum() - 1}]
+    ref = so.minimize(lambda x: np.sum((x @ A) ** 2), np.array([0.3, 0.3, 0.4, 0.5]), bounds=[(0, 1)] * 3 + [(0, None)],
+                      constraints=cons, method="SLSQP", options=dict(ftol=1e-15, maxiter=1000))
+    assert np.sum((lam @ A) ** 2) == pytest.approx(ref.fun, rel=1e-6, abs=1e-12)
+    assert lam[:3].sum() == pytest.approx(1.0, abs=1e-12) and (lam >= 0).all()
+
+
+def test_bundle_direction_at_a_kink_and_on_the_cap():
+    """Hand-computed min-norm elements: |x_1| + 0.1 x_2 sampled on both sides of its kink gives (0, 0.1); a
+    gradient (1, -1) against the outward normal (0, 1) of an active constraint gives (1, 0) (the tangent part)."""
+    t = lambda *v: torch.tensor(v, **DT64)
+    d = _bundle_direction([t(1.0, 0.1), t(-1.0, 0.1)], None)
+    assert torch.allclose(d, t(0.0, 0.1), atol=1e-10)
+    d = _bundle_direction([t(1.0, -1.0)], t(0.0, 1.0))
+    assert torch.allclose(d, t(1.0, 0.0), atol=1e-10)
+    d = _bundle_direction([t(1.0, 1.0)], t(0.0, 1.0))          # pointing inward already: the normal is not used
+    assert torch.allclose(d, t(1.0, 1.0), atol=1e-10)
+
+
+def test_support_normal_against_central_differences():
+    """The gradient of the support abscissa in the designer's parameters, against central differences of numpy's
+    eigenvalues of the alternative plants."""
+    P = _problem(1)
+    build = secret_builder(P)
+    ps = _start(P, 2)
+    a, g = _support_normal(P, build, ps)
+    A, B = P.A.numpy(), P.B.numpy()
+
+    def absc(q):
+        E = build(q).secrets.detach().numpy()
+        return max(np.linalg.eigvals(A + B @ (E[i] - E[j])).real.max() for i in range(2) for j in range(2) if i != j)
+    assert a == pytest.approx(absc(ps), rel=1e-10, abs=1e-12)
+    gen = torch.Generator().manual_seed(3)
+    v = [torch.randn(p.shape, generator=gen, **DT64) for p in ps]
+    h = 1e-6
+    fd = (absc([p + h * w for p, w in zip(ps, v)]) - absc([p - h * w for p, w in zip(ps, v)])) / (2 * h)
+    an = float(g @ torch.cat([w.reshape(-1) for w in v]))
+    assert an == pytest.approx(fd, rel=1e-4, abs=1e-8)
+
+
 def test_envelope_gradient_matches_the_best_response_derivative():
     """With one active piece per record the designer's direction is the gradient of log V* (envelope theorem):
     its derivative along a random direction matches central differences of the re-solved best response."""
@@ -136,6 +182,10 @@ def test_stackelberg_descends_monotonically_and_respects_the_cap():
     assert 0 < ARMIJO_C < 1
     if res.settled:
         assert res.gap_history[-1] <= 0.01 * dmg[-1]
+    for r in res.log:                                      # the bundle contains the point's own element
+        if r.get("stationarity_point") is not None:
+            assert r["stationarity"] <= r["stationarity_point"] * (1 + 1e-6) + 1e-12
+            assert r["bundle"] >= 1
 
 
 def test_policy_keeps_the_bet_and_the_offset():

@@ -49,7 +49,7 @@ from .certified import SecretCamouflage, abscissa_cap, certified_damage, expecte
 from .problem import DesignProblem
 
 __all__ = ["GAME_METHODS", "StackelbergResult", "FourierTimePart", "secret_builder", "play_stackelberg",
-           "STAT_TOL", "ARMIJO_C", "LR_MIN"]
+           "STAT_TOL", "ARMIJO_C", "LR_MIN", "GOLDSTEIN_RADIUS"]
 
 GAME_METHODS = ("stackelberg", "simultaneous", "extragradient", "optimistic")
 # Stationarity of the designer's problem: ||grad f|| ||theta|| below this (a relative step of 1 % lowers the
@@ -62,6 +62,13 @@ LR_MIN = 1e-4
 QP_ITERS = 300
 # The line search starts each round from twice the last accepted step, at most this.
 LR_MAX = 0.5
+# Goldstein stationarity (docs/theory.md, section 14): the radius of the ball (relative to ||theta||) whose
+# gradients enter the designer's bundle, the most gradients sampled per round, the bundle's size, and the
+# iterations of its min-norm problem.
+GOLDSTEIN_RADIUS = 0.01
+MAX_SAMPLES = 3
+BUNDLE_MAX = 12
+BUNDLE_QP_ITERS = 3000
 
 
 class FourierTimePart:
@@ -140,19 +147,24 @@ def _normalised(params: list, grads: list, lr: float) -> list:
     return [(p - lr * pn / gn * g).detach() for p, g in zip(params, grads)]
 
 
-def _simplex_qp(Gram: torch.Tensor, lin: torch.Tensor, groups: list, iters: int = QP_ITERS) -> torch.Tensor:
-    """``argmin_lam lam'Gram lam + 2 lin'lam`` over a product of simplices (``groups``: index lists), by
-    projected gradient with step ``1 / (2 lambda_max(Gram))`` (small dense problems: numpy)."""
+def _simplex_qp(Gram: torch.Tensor, lin: torch.Tensor, groups: list, iters: int = QP_ITERS,
+                cone: tuple = ()) -> torch.Tensor:
+    """``argmin_lam lam'Gram lam + 2 lin'lam`` over a product of simplices (``groups``: index lists) and, for the
+    indices in ``cone``, ``lam >= 0`` (a cone of normals), by projected gradient with step
+    ``1 / (2 lambda_max(Gram))`` (small dense problems: numpy)."""
     import numpy as np
     Gm, b = Gram.detach().cpu().numpy(), lin.detach().cpu().numpy()
     lam = np.zeros(Gm.shape[0])
     for gi in groups:
         lam[gi] = 1.0 / len(gi)
+    cone = list(cone)
     L = 2 * float(np.linalg.eigvalsh(Gm)[-1])
     if not L > 0:                                     # every piece's gradient is zero: any weights do
         return torch.as_tensor(lam, dtype=Gram.dtype, device=Gram.device)
     for _ in range(iters):
         y = lam - (2 * Gm @ lam + 2 * b) / L
+        if cone:
+            lam[cone] = np.maximum(y[cone], 0.0)
         for gi in groups:                             # Euclidean projection on each simplex
             u = np.sort(y[gi])[::-1]
             css = np.cumsum(u) - 1
@@ -161,7 +173,7 @@ def _simplex_qp(Gram: torch.Tensor, lin: torch.Tensor, groups: list, iters: int 
     return torch.as_tensor(lam, dtype=Gram.dtype, device=Gram.device)
 
 
-def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
+def _min_norm_subgradient(P, build, params, br, rtol, attack_dt, info=None):
     """The designer's steepest-descent direction at a kink of ``f = log V* + penalty``: the min-norm element of
     the convex hull of the gradients of the ``rtol``-active pieces (docs/theory.md, section 14).
 
@@ -202,6 +214,8 @@ def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
     _, _, data = P.explore(cam)
     pen = P.constraints(data).penalty.mean()
     w = 1.0 / (N * max(V, 1e-300))
+    if info is not None:
+        info["pieces"] = [dict(record=i, piece=k, value=float(tab[k, i]), top=float(top[i])) for k, i in active]
     if len(active) == N:                              # one piece per record: the plain (envelope) gradient
         g = torch.autograd.grad(w * vals.sum() + pen, ps, allow_unused=True)
         return [(z if z is not None else torch.zeros_like(p)).detach() for z, p in zip(g, params)], N
@@ -216,6 +230,10 @@ def _min_norm_subgradient(P, build, params, br, rtol, attack_dt):
     # the pieces of one record: the hull of their gradients; the records add (each with its own weights)
     lam = _simplex_qp(A @ A.T, A @ b, groups)
     d = lam @ A + b
+    if info is not None:
+        for a, pc in enumerate(info["pieces"]):
+            pc.update(grad_norm=float(A[a].norm()), weight=float(lam[a]))
+        info["penalty_grad_norm"] = float(b.norm())
     out, o = [], 0
     for p in params:
         out.append(d[o:o + p.numel()].reshape(p.shape).to(p))
@@ -247,6 +265,45 @@ def _projector(P, build, cap):
         _, rho, a = shrink_support(P, lambda r: build([ps[0] * r, *ps[1:]]), cap=cap)
         return [ps[0] * rho, *ps[1:]], rho, a
     return project
+
+
+def _flat(ts: list) -> torch.Tensor:
+    return torch.cat([t.detach().reshape(-1) for t in ts])
+
+
+def _unflat(v: torch.Tensor, like: list) -> list:
+    out, o = [], 0
+    for p in like:
+        out.append(v[o:o + p.numel()].reshape(p.shape).to(p))
+        o += p.numel()
+    return out
+
+
+def _support_normal(P, build, params):
+    """``(abscissa, gradient)``: the largest spectral abscissa of the alternative plants ``A + B (E_i - E_j)`` and
+    its gradient in the designer's parameters (flat; None when it is not finite, e.g. at a repeated eigenvalue)."""
+    ps = [p.detach().clone().requires_grad_(True) for p in params]
+    E = build(ps).secrets
+    N = E.shape[0]
+    if N < 2:
+        return float("-inf"), None
+    i, j = torch.triu_indices(N, N, 1, device=E.device)
+    D = E[i] - E[j]
+    a = torch.linalg.eigvals(P.A + P.B @ torch.cat([D, -D])).real.amax()
+    g = torch.autograd.grad(a, ps, allow_unused=True)
+    g = _flat([z if z is not None else torch.zeros_like(p) for z, p in zip(g, ps)])
+    return float(a.detach()), (g if bool(torch.isfinite(g).all()) else None)
+
+
+def _bundle_direction(grads: list, normal: Optional[torch.Tensor]) -> torch.Tensor:
+    """The min-norm element of ``conv(grads) + cone(normal)`` (flat vectors; ``normal`` None: no cone): the
+    Goldstein direction of docs/theory.md, section 14, with the admissible supports' outward normal when the cap
+    is within reach."""
+    Am = torch.stack(grads + ([normal] if normal is not None else []))
+    k = len(grads)
+    lam = _simplex_qp(Am @ Am.T, torch.zeros(Am.shape[0], dtype=Am.dtype, device=Am.device), [list(range(k))],
+                      iters=BUNDLE_QP_ITERS, cone=(k,) if normal is not None else ())
+    return lam @ Am
 
 
 def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage], params: list, *,
@@ -312,54 +369,112 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
     br = best_response(params, G)
     rows = [row(0, br, _penalty(P, build, params), 0.0, 0, params)]
     settled, reason = False, f"round limit {rounds} reached"
-    step, prev = lr, None
+    step, prev, bundle = lr, None, []
     for rnd in range(1, rounds + 2):
         last = rows[-1]
         gap_ok = last["gap"] <= tol * last["damage"]
         if rnd > rounds and not gap_ok:
             break                                     # not settled whatever the stationarity: no gradient needed
-        if method == "stackelberg":
+        if method != "stackelberg":
+            gp, gg, _, _ = grads(params, G)
+            stat = _norm(gp) * _norm(params)
+            last["stationarity"] = stat
+            if log:
+                log(f"  [{method}] round {rnd - 1:3d}  stationarity ||grad f|| ||theta|| = {stat:.3g}")
+            if gap_ok and stat <= stat_tol:
+                settled, reason = True, f"gap below {tol:g} x damage and stationarity {stat:.3g} <= {stat_tol:g}"
+                break
+            if rnd > rounds:
+                break
+        else:
             G = br.guess.clone()
             with torch.no_grad():
                 policy = _policy(G, build(params).secrets)
-        if method == "stackelberg":
-            gp, n_active = _min_norm_subgradient(P, build, params, br, tol, attack_dt)
-            last["active_pieces"] = n_active
-        else:
-            gp, gg, _, _ = grads(params, G)
-        stat = _norm(gp) * _norm(params)
-        last["stationarity"] = stat
-        if log:
-            log(f"  [{method}] round {rnd - 1:3d}  stationarity ||grad f|| ||theta|| = {stat:.3g}")
-        if gap_ok and stat <= stat_tol:
-            settled, reason = True, f"gap below {tol:g} x damage and stationarity {stat:.3g} <= {stat_tol:g}"
-            break
-        if rnd > rounds:
-            break
-        backtracks = 0
-        if method == "stackelberg":
-            # projected Armijo backtracking on the designer's true objective f = log V* + penalty
+            # the designer's bundle (docs/theory.md, section 14): the min-norm element of the rtol-active pieces
+            # here, every gradient sampled within the Goldstein ball of radius GOLDSTEIN_RADIUS ||theta|| (kept
+            # from earlier rounds while their points stay inside), and the support's outward normal when the cap
+            # is within reach of the ball
+            info = {}
+            g0, n_active = _min_norm_subgradient(P, build, params, br, tol, attack_dt, info=info)
+            x = _flat(params)
+            r_ball = GOLDSTEIN_RADIUS * float(x.norm())
+            bundle = [(pt, g) for pt, g in bundle if float((pt - x).norm()) <= r_ball][-(BUNDLE_MAX - 1):]
+            bundle.append((x, _flat(g0)))
+            a_sup, n_sup = _support_normal(P, build, params) if cap is not None else (float("-inf"), None)
+            normal = n_sup if (n_sup is not None and cap - a_sup <= r_ball * float(n_sup.norm())) else None
+
+            def direction():
+                d = _bundle_direction([g for _, g in bundle], normal)
+                return d, float(d.norm()) * float(x.norm())
+            d, stat = direction()
+            stat_point = _norm(g0) * float(x.norm())
+            last.update(active_pieces=n_active, pieces=info.get("pieces"), stationarity=stat,
+                        stationarity_point=stat_point, bundle=len(bundle), cap_active=normal is not None)
+            if log:
+                log("    pieces " + "; ".join(f"r{q['record']} k{q['piece']} {q['value']:.6g}"
+                                             + (f" |g| {q['grad_norm']:.3g} w {q['weight']:.2f}" if 'weight' in q else "")
+                                             for q in info["pieces"]) + f"  shrink {rho:.4g}")
+                log(f"  [{method}] round {rnd - 1:3d}  stationarity (Goldstein, {len(bundle)} gradients"
+                    f"{', cap normal' if normal is not None else ''}) {stat:.3g}; at the point alone {stat_point:.3g}")
+            if gap_ok and stat <= stat_tol:
+                settled, reason = True, (f"gap below {tol:g} x damage and Goldstein stationarity {stat:.3g} <= "
+                                         f"{stat_tol:g} (radius {GOLDSTEIN_RADIUS:g} ||theta||)")
+                break
+            if rnd > rounds:
+                break
+            # projected Armijo backtracking on the designer's true objective f = log V* + penalty; a trial that
+            # fails at a step of at most twice the radius adds a gradient sampled in the ball (at the trial when it
+            # lies inside, else on the ball's boundary along the direction) and retries the same step with the new
+            # bundle direction (a null step); larger failed steps are halved
+            backtracks, samples = 0, 0
             step = min(2.0 * step, LR_MAX) if rnd > 1 else lr
             while True:
-                trial, rho_t, absc_t = project(_normalised(params, gp, step))
+                d_list = _unflat(d, params)
+                trial, rho_t, absc_t = project(_normalised(params, d_list, step))
                 with torch.no_grad():
                     E_t = build(trial).secrets
                 br_t = best_response(trial, policy(E_t))
                 pen_t = _penalty(P, build, trial)
                 f_t = math.log(max(br_t.value, 1e-300)) + pen_t
-                pred = sum(float((g * (p - q)).sum()) for g, p, q in zip(gp, params, trial))
+                pred = float((d * (x - _flat(trial))).sum())
                 if math.isfinite(f_t) and f_t <= last["objective"] - ARMIJO_C * max(pred, 0.0):
                     break
+                if samples < MAX_SAMPLES and step <= 2 * GOLDSTEIN_RADIUS:
+                    # the first-order model failed on the ball's scale: sample the ball
+                    sp, br_s = trial, br_t
+                    if float((_flat(trial) - x).norm()) > r_ball:
+                        sp = project(_normalised(params, d_list, GOLDSTEIN_RADIUS))[0]
+                        with torch.no_grad():
+                            E_s = build(sp).secrets
+                        br_s = best_response(sp, policy(E_s))
+                    if float((_flat(sp) - x).norm()) <= r_ball * (1 + 1e-9):
+                        g_s, _ = _min_norm_subgradient(P, build, sp, br_s, tol, attack_dt)
+                        bundle.append((_flat(sp), _flat(g_s)))
+                        samples += 1
+                        d, stat = direction()
+                        last.update(stationarity=stat, bundle=len(bundle))
+                        if log:
+                            log(f"    null step at {step:.3g}: sampled a gradient in the ball, Goldstein "
+                                f"stationarity {stat:.3g} ({len(bundle)} gradients)")
+                        if gap_ok and stat <= stat_tol:
+                            br_t = "settled"
+                            break
+                        continue
                 backtracks += 1
                 step *= 0.5
                 if step < lr_min:
                     br_t = None
                     break
+            if isinstance(br_t, str):
+                settled, reason = True, (f"gap below {tol:g} x damage and Goldstein stationarity {stat:.3g} <= "
+                                         f"{stat_tol:g} (radius {GOLDSTEIN_RADIUS:g} ||theta||)")
+                break
             if br_t is None:
                 settled = gap_ok
                 reason = (f"no Armijo decrease for relative steps down to {lr_min:g} (stationary to that resolution; "
-                          f"stationarity measure {stat:.3g}); gap {'below' if gap_ok else 'above'} {tol:g} x damage")
+                          f"Goldstein stationarity {stat:.3g}); gap {'below' if gap_ok else 'above'} {tol:g} x damage")
                 break
+            last.update(samples=samples)
             params, br, rho, absc = trial, br_t, rho_t, absc_t
             rows.append(row(rnd, br, pen_t, step, backtracks, params, stale=G))
             continue
