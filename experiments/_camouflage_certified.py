@@ -101,11 +101,11 @@ def certified_checks(P, c: dict) -> tuple[dict, dict]:
     s = c["stackelberg"]
     gap, dmg = s["gap_history"][-1], s["damage_history"][-1]
     game = dict(passed=bool(s["settled"]), detail=f"settled (gap < {GAP_TOL:.0%} of the damage and the designer "
-                f"stationary, docs/theory.md, section 14): {'yes' if s['settled'] else 'no'} ({s['stop_reason']}); "
+                f"stationary in Goldstein's sense, docs/theory.md, section 14): {'yes' if s['settled'] else 'no'} ({s['stop_reason']}); "
                 f"final exploitability gap {gap:.4g} = {gap / max(dmg, 1e-300):.3%} of the best-response damage "
                 f"{dmg:.4g} after {len(s['gap_history']) - 1} designer steps; gap per round: "
                 + ", ".join(f"{z:.3g}" for z in s["gap_history"]) + "; damage per round: "
-                + ", ".join(f"{z:.5g}" for z in s["damage_history"]) + "; stationarity ||grad f|| ||theta|| per round: "
+                + ", ".join(f"{z:.5g}" for z in s["damage_history"]) + "; Goldstein stationarity per round: "
                 + ", ".join("-" if z is None else f"{z:.3g}" for z in s["stationarity_history"]))
     return learned, game
 

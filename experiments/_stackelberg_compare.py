@@ -2,8 +2,9 @@
 
     python experiments/_stackelberg_compare.py --system consensus --rounds 15 --out results/stackelberg_consensus.json
 
-Writes ``{method: {gap_history, damage_history, stationarity_history, settled, stop_reason, seconds, log}}``; used
-and each method's final parameters to ``OUT.<method>.pt``; used for the comparison in docs/theory.md, section 14 (experiments/camouflage_design.py plays the Stackelberg game only).
+Writes ``{method: {gap_history, damage_history, stationarity_history (Goldstein, the stopping rule's measure),
+stationarity_point_history (the norm at the point alone), settled, stop_reason, seconds, log}}`` and each method's
+final parameters to ``OUT.<method>.pt``; used for the comparison in docs/theory.md, section 14 (experiments/camouflage_design.py plays the Stackelberg game only).
 Every method projects the designer on the admissible supports (the abscissa cap of the alternative plants).
 """
 from __future__ import annotations
@@ -49,6 +50,7 @@ def main(argv=None):
                              log=lambda s: print(s, flush=True))
         out[m] = dict(gap_history=r.gap_history, damage_history=r.damage_history,
                       stationarity_history=r.stationarity_history, stale_gap_history=r.stale_gap_history,
+                      stationarity_point_history=[z.get("stationarity_point") for z in r.log],
                       settled=r.settled, stop_reason=r.stop_reason,
                       cap=r.cap, seconds=r.seconds, log=r.log)
         print(f"{m}: settled {r.settled} ({r.stop_reason}), {len(r.log) - 1} steps, {r.seconds:.0f} s", flush=True)

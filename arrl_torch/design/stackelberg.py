@@ -21,10 +21,14 @@ in play achieves) and the best-response damage. The attacker in play is the grad
 gradient methods; in the Stackelberg game it is the previous best response as a policy (per record the same
 bet on a draw, ``0`` or the mean, with the same offset, against the new published distribution: the attacker
 knows the distribution, so a bet on draw ``j`` moves with ``E_j``), and ``stale_gap`` is the gap of the previous
-best response held as a fixed matrix. Stopping rule (docs/theory.md, section 14): the game has *settled* when the gap is below
-``tol`` times the damage and the designer's problem is stationary, i.e. its first-order measure
-``||grad f|| ||theta||`` (the decrease of ``f`` per unit relative step; ``f`` is invariant to the scale of
-``theta``) is below ``stat_tol``, or no relative step down to ``lr_min`` gives an Armijo decrease.
+best response held as a fixed matrix. Stopping rule (docs/theory.md, section 14): the game has *settled* when the
+gap is below ``tol`` times the damage and the designer's problem is stationary in Goldstein's sense: the min-norm
+element ``g`` of the convex hull of the gradients of ``f`` sampled in the ball of radius ``GOLDSTEIN_RADIUS
+||theta||`` (plus the support's outward normal with a non-negative multiplier when the cap is within reach) has
+``||g|| ||theta||`` below ``stat_tol`` (the decrease of ``f`` per unit relative step anywhere in the ball; ``f``
+is invariant to the scale of ``theta``), or no relative step down to ``lr_min`` gives an Armijo decrease. ``f``
+has kinks the piece table does not show (the largest eigenvalues inside the dual values of (14.2)), so the norm
+of one gradient is not a stationarity measure; the bundle is also the descent direction.
 
 Every designer iterate is projected on the admissible supports (14.4) (``cap``): the constants are shrunk
 towards the shared part until every alternative plant ``A + B (E_i - E_j)`` has spectral abscissa at most ``cap``
@@ -104,8 +108,9 @@ def secret_builder(P: DesignProblem, mask: Optional[torch.Tensor] = None, *, exa
 class StackelbergResult:
     """params : the designer's final parameters; log : per-round dicts (``round``, ``damage`` = best-response
     damage, ``gap``, ``stale_gap``, ``attacker_damage``, ``penalty``, ``objective`` = ``log damage + penalty``,
-    ``stationarity``,
-    ``step``, ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
+    ``stationarity`` (Goldstein, the stopping rule's measure), ``stationarity_point`` (the norm of the min-norm
+    element at the point alone), ``bundle`` (gradients in the ball), ``samples`` (new ones this round),
+    ``cap_active``, ``pieces`` (the active pieces: record, piece, value, gradient norm, weight), ``step``, ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
     stationarity_history, stale_gap_history : lists; settled : bool (the stopping rule of the module docstring); stop_reason : str;
     guess : the attacker's final guess; cap : the abscissa cap of the support (None: none); seconds."""
 
@@ -408,6 +413,25 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
                 return d, float(d.norm()) * float(x.norm())
             d, stat = direction()
             stat_point = _norm(g0) * float(x.norm())
+            samples = 0
+            # Sample the ball on its boundary along the direction when the line search works on the ball's scale
+            # (the last accepted step at most 4 radii: the first-order model has been failing nearby), while a
+            # sample lowers the measure by at least 10 %.
+            if rnd > 1 and step <= 4 * GOLDSTEIN_RADIUS and not (gap_ok and stat <= stat_tol):
+                while samples < MAX_SAMPLES:
+                    sp = project(_normalised(params, _unflat(d, params), GOLDSTEIN_RADIUS))[0]
+                    if not float((_flat(sp) - x).norm()) <= r_ball * (1 + 1e-9):
+                        break
+                    with torch.no_grad():
+                        E_s = build(sp).secrets
+                    g_s, _ = _min_norm_subgradient(P, build, sp, best_response(sp, policy(E_s)), tol, attack_dt)
+                    bundle.append((_flat(sp), _flat(g_s)))
+                    samples += 1
+                    d, stat_new = direction()
+                    drop = stat_new < 0.9 * stat
+                    stat = stat_new
+                    if not drop or (gap_ok and stat <= stat_tol):
+                        break
             last.update(active_pieces=n_active, pieces=info.get("pieces"), stationarity=stat,
                         stationarity_point=stat_point, bundle=len(bundle), cap_active=normal is not None)
             if log:
@@ -426,7 +450,7 @@ def play_stackelberg(P: DesignProblem, build: Callable[[list], SecretCamouflage]
             # fails at a step of at most twice the radius adds a gradient sampled in the ball (at the trial when it
             # lies inside, else on the ball's boundary along the direction) and retries the same step with the new
             # bundle direction (a null step); larger failed steps are halved
-            backtracks, samples = 0, 0
+            backtracks = 0
             step = min(2.0 * step, LR_MAX) if rnd > 1 else lr
             while True:
                 d_list = _unflat(d, params)
