@@ -27,8 +27,10 @@ element ``g`` of the convex hull of the gradients of ``f`` sampled in the ball o
 ||theta||`` (plus the support's outward normal with a non-negative multiplier when the cap is within reach) has
 ``||g|| ||theta||`` below ``stat_tol`` (the decrease of ``f`` per unit relative step anywhere in the ball; ``f``
 is invariant to the scale of ``theta``), or no relative step down to ``lr_min`` gives an Armijo decrease. ``f``
-has kinks the piece table does not show (the largest eigenvalues inside the dual values of (14.2)), so the norm
-of one gradient is not a stationarity measure; the bundle is also the descent direction.
+has kinks the piece table does not show (the inner maxima over the attack signal inside every ``d_j`` of (14.2)),
+so the norm of one gradient is not a stationarity measure; the bundle is also the descent direction. Every
+bundle element is a gradient at a point of the ball and the normal is the largest abscissa's alone, so the
+measure is never below the exact Goldstein one (conservative).
 
 Every designer iterate is projected on the admissible supports (14.4) (``cap``): the constants are shrunk
 towards the shared part until every alternative plant ``A + B (E_i - E_j)`` has spectral abscissa at most ``cap``
@@ -110,9 +112,11 @@ class StackelbergResult:
     damage, ``gap``, ``stale_gap``, ``attacker_damage``, ``penalty``, ``objective`` = ``log damage + penalty``,
     ``stationarity`` (Goldstein, the stopping rule's measure), ``stationarity_point`` (the norm of the min-norm
     element at the point alone), ``bundle`` (gradients in the ball), ``samples`` (new ones this round),
-    ``cap_active``, ``pieces`` (the active pieces: record, piece, value, gradient norm, weight), ``step``, ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
-    stationarity_history, stale_gap_history : lists; settled : bool (the stopping rule of the module docstring); stop_reason : str;
-    guess : the attacker's final guess; cap : the abscissa cap of the support (None: none); seconds."""
+    ``cap_active``, ``pieces`` (the active pieces: record, piece, value, gradient norm, weight), ``step``,
+    ``backtracks``, ``support_abscissa``, ``shrink``, ``seconds``); gap_history, damage_history,
+    stationarity_history, stale_gap_history : lists; settled : bool (the stopping rule of the module docstring);
+    stop_reason : str; guess : the attacker's final guess; cap : the abscissa cap of the support (None: none);
+    seconds."""
 
     params: list
     log: list
