@@ -142,19 +142,33 @@ def frontier(P, ccfg, mask, seed, log) -> dict:
                                                            tg, **kwf),
              "mlp": MLPCamouflage(mlp0, m, n, 1.0, tg, **kwf)}
     out = {}
-    gamma0 = P.gamma
+    gamma0, cap = P.gamma, abscissa_cap(P)
     for fam, fc in parts.items():
         tp = None if fc is None else RawTimePart(fc, m, n)
         rows = []
         for k in ccfg["frontier"]:
-            sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * gamma0, tg, exact=True)
+            # the admissible support (14.4), as for the designs: the constants +-2C shrunk by rho until every
+            # alternative plant A + B (E_i - E_j) meets the abscissa cap, at the scale of rho = 1 (a shrunk secret
+            # uses less than the budget; with both signs drawn its sup stays within gamma)
+            full = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * gamma0, tg, exact=True)
+
+            def make(rho, full=full, tp=tp, k=k):
+                sec = SecretCamouflage(torch.cat([C, -C]) * (2.0 * rho), tp, k * gamma0, tg, exact=True)
+                if float(sec.scale) > float(full.scale):
+                    sec.scale = full.scale.clone()
+                return sec
+            sec, rho, a = shrink_support(P, make, cap=cap)
             cert = certified_damage(P, sec.secrets, steps=0, attack_dt=ccfg["attack_dt"])
             with torch.no_grad():                     # the real explorations, one per draw
                 _, _, data = P.explore(sec)
-                er = float(P.constraints(data).energy_ratio.mean())
+                cons = P.constraints(data)
+                er = float(cons.energy_ratio.mean())
+                feasible = bool(cons.feasible.all())
             rows.append(dict(gamma=k * gamma0, certified=cert.value if cert.resolved else None, energy_ratio=er,
+                             feasible=feasible, shrink=rho, support_abscissa=a, cap=cap,
                              class_best_response=cert.best_response, unresolved_reason=cert.unresolved_reason))
-            log(f"  {fam:17s} gamma {k * gamma0:.4g}  certified {cert.value:.4g}  E/E0 {er:.3f}")
+            log(f"  {fam:17s} gamma {k * gamma0:.4g}  shrink {rho:.3g}  certified {cert.value:.4g}"
+                f"{'' if cert.resolved else ' UNRESOLVED'}  E/E0 {er:.4g}{'' if feasible else ' (infeasible)'}")
         out[fam] = rows
     return out
 

@@ -156,9 +156,16 @@ def _frontier(figs, front):
     fig, ax = figs.new(1, 2, figsize=(11, 4))
     for k, (fam, rows) in enumerate(front.items()):
         mk = MARKERS[k % len(MARKERS)]
-        y = [np.nan if z[key] is None else z[key] for z in rows]
-        ax[0].plot([z["gamma"] for z in rows], y, marker=mk, label=fam)
-        ax[1].plot([z["energy_ratio"] for z in rows], y, marker=mk, label=fam)
+        ok = [z.get("feasible", True) and z[key] is not None for z in rows]      # infeasible points left out
+        y = [z[key] if o else np.nan for z, o in zip(rows, ok)]
+        lab = fam if any(ok) else f"{fam} (no feasible point)"
+        ax[0].plot([z["gamma"] for z in rows], y, marker=mk, label=lab)
+        ax[1].plot([z["energy_ratio"] if o else np.nan for z, o in zip(rows, ok)], y, marker=mk, label=lab)
+    vals = [z[key] for rows in front.values() for z in rows if z.get("feasible", True) and z[key] is not None]
+    for a in ax:
+        a.yaxis.get_major_formatter().set_useOffset(False)       # a flat frontier reads as flat
+        if vals and max(vals) - min(vals) <= 1e-6 * max(abs(v) for v in vals):
+            a.set_ylim(0.9 * min(vals), 1.1 * max(vals))
     ax[0].set(xlabel=r"ISS budget $\gamma$ (same unit as $F$)", ylabel=DAMAGE, title=f"{what} vs budget")
     ax[1].set(xlabel=r"exploration energy $E / E_{none}$ " + DIMENSIONLESS, ylabel=DAMAGE,
               title=f"{what} vs exploration energy")
@@ -166,7 +173,8 @@ def _frontier(figs, front):
         a.legend(title="family")
     return figs.save(fig, "frontier.png", f"the designer's frontier: {what} of a two-draw secret "
                      "(random constants +-C, one seeded time part per family) "
-                     "against the budget gamma and the exploration energy, per family"
+                     "against the budget gamma and the exploration energy, per family (points whose exploration breaks the "
+                     "energy or conditioning constraint, or whose bound is unresolved, left out)"
                      + ("" if certified else " (--quick: the class best response, not the model-free bound)"))
 
 

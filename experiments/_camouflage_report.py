@@ -244,9 +244,18 @@ def _frontier_section(payload) -> list:
             if secs is not None else "."), "",
          "| family | " + " | ".join(f"gamma {b:.4g}: damage / E/E_none" for b in budgets) + " |",
          "|---|" + "---|" * len(budgets)]
+    def cell(z):
+        txt = f"{_num(z[key])} / {z['energy_ratio']:.4g}"
+        if z.get("shrink", 1.0) < 1.0:
+            txt += f" (shrink {z['shrink']:.3g})"
+        return txt + ("" if z.get("feasible", True) else " infeasible")
     for f in fams:
-        L.append(f"| {f} | " + " | ".join(f"{_num(z[key])} / {z['energy_ratio']:.3f}" for z in front[f]) + " |")
-    return L + [""]
+        L.append(f"| {f} | " + " | ".join(cell(z) for z in front[f]) + " |")
+    note = ("Shrink: the secret's constants scaled by this factor so that every alternative plant meets the abscissa "
+            "cap of the admissible supports (docs/theory.md, section 14.4), at the scale of the unshrunk secret. "
+            "Infeasible: an exploration breaks the design problem's energy or conditioning constraint (left out of "
+            "frontier.png). n/a: the bound is numerically unresolved (its reason in results.json).")
+    return L + ["", note, ""]
 
 
 def _nonlinear_section(P, payload) -> list:
