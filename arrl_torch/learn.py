@@ -80,6 +80,10 @@ NORMAL_COND = 6e5
 NORMAL_ACCEPT = 1e-8
 # ... and when there are at least this many problems in the batch (for fewer, one LAPACK gels call is faster).
 NORMAL_MIN_BATCH = 16
+# A batch whose data matrices D exceed twice this many bytes is solved in chunks of about this size (_Chunked;
+# at least NORMAL_MIN_BATCH problems each), so that a chunk's temporaries stay in the cache.
+CHUNK_BYTES = 2 * 2 ** 20
+CHUNKING = True
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15
 
@@ -367,9 +371,10 @@ class _Factored:
         res = (A_bot @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - r_bot
         return torch.linalg.vector_norm(res, dim=-1) / torch.linalg.vector_norm(r, dim=-1).clamp_min(1e-300)
 
-    def rank_check(self, K0: torch.Tensor, Q: torch.Tensor):
+    def rank_check(self, K0: torch.Tensor, Q: torch.Tensor, start: Optional[torch.Tensor] = None):
         """Rank, column count and condition number of the iteration matrix at ``K0`` (``P``, ``K`` columns,
-        camouflage columns projected out)."""
+        camouflage columns projected out); ``start``: the condition estimate's random start (see
+        :func:`_cond_estimate`)."""
         p, f = self.p, self.f
         entry = self._entry(K0.detach(), Q.detach())
         A = entry[2].detach()
@@ -396,7 +401,7 @@ class _Factored:
                 G = torch.cat([G, G.new_zeros(*G.shape[:-2], q - G.shape[-2], q)], -2)
             RG = torch.linalg.qr(G, mode="r")[1]                                 # (*b, q, q)
         q = RG.shape[-1]
-        conds = _cond_estimate(RG)
+        conds = _cond_estimate(RG, start=start)
         if bool((~(conds * self.rank_rtol < 1e-3)).any()):
             # Near (or past) the rank threshold: exact singular values of the small triangular factor.
             s = torch.linalg.svdvals(RG)
@@ -411,7 +416,8 @@ class _Factored:
         return ranks, q, conds
 
     def first_order_error(self, K_prev: torch.Tensor, K: torch.Tensor, P: torch.Tensor, BtP, Q: torch.Tensor,
-                          eta: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+                          eta: torch.Tensor, generator: torch.Generator,
+                          noise: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Relative change ``(*b,)`` of ``K`` to first order when every entry of the data matrix ``D`` is
         perturbed by a relative random error of size ``eta`` (*b,) (docs/theory.md, section 5).
 
@@ -419,7 +425,8 @@ class _Factored:
         fixed point is the change of one least-squares step: ``dk = (R_D M)^+ Q_D' e`` with ``e = E w`` the
         equation error (``w`` the coefficient vector of the solution on the columns of ``D``). ``e`` is
         drawn with its exact distribution (independent normal, variance ``eta^2 sum_j D_ij^2 w_j^2``) and
-        ``Q_D' e`` is applied with the Householder reflectors of the one QR (no ``Q_D`` is formed)."""
+        ``Q_D' e`` is applied with the Householder reflectors of the one QR (no ``Q_D`` is formed). ``noise``
+        ``(*b, rows of D)``: the standard normal draw, when the caller has drawn it (a chunked batch)."""
         n, p, f = self.n, self.p, self.f
         iab, half = _sym_gather(n, K.device, K.dtype)
         RK = self.R @ K_prev
@@ -429,7 +436,8 @@ class _Factored:
         fixed = [P.flatten(-2)[..., iab]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
         w = torch.cat(fixed + [w_xx, w_u], -1)                                    # (*b, d)
         sd = torch.linalg.vector_norm(self.D * w.unsqueeze(-2), dim=-1)           # (*b, L)
-        noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
+        if noise is None:
+            noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
         e = eta.unsqueeze(-1) * sd * noise
         hh, tau = self.householder
         shape = e.shape[:-1]
@@ -439,6 +447,139 @@ class _Factored:
         entry = self._entry(K_prev, Q)
         dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
+
+
+class _Chunked:
+    """:class:`_Factored` of a large batch as one ``_Factored`` per chunk of the (flattened) batch, with the same
+    methods; every call runs chunk by chunk and concatenates.
+
+    Each chunk's data matrix is about ``CHUNK_BYTES``, so the chunk's temporaries stay in the cache and are reused
+    by the allocator instead of being mapped afresh (and page-faulted in) at every call, which is what a batch
+    of 1024 consensus-size problems costs unchunked (docs/theory.md, section 5). The batch-wide decisions are
+    taken as for the whole batch: the normal equations only when every chunk qualifies, the rank-deficient
+    treatment of the fixed block for every chunk when one chunk needs it, and the error estimate's normal draw
+    once for the whole batch. Per-element results are therefore those of the unchunked solver (bit for bit
+    when every chunk takes the same least-squares path; each chunk falls back to Householder QR on its own)."""
+
+    def __init__(self, data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rtol: float, chunk: int):
+        self.batch = torch.Size(batch)
+        N = self.batch.numel()
+
+        def flat(z, core):
+            if z is None:
+                return None
+            return z.expand(*self.batch, *z.shape[z.dim() - core:]).reshape(N, *z.shape[z.dim() - core:])
+        blocks = [(data.dxx, 2), (data.Ixx, 2), (data.Ixu, 3), (data.Ixpsi, 3), (data.dx, 2), (data.Ix, 2),
+                  (data.Iu, 2), (data.Ipsi, 2)]
+        flat_blocks = [flat(z, c) for z, c in blocks]
+        Rf = flat(R, 2) if R.dim() > 2 else R
+        k = max(1, N // chunk)
+        bounds = [N * i // k for i in range(k + 1)]
+        self.subs = []
+        for i0, i1 in zip(bounds[:-1], bounds[1:]):
+            part = IntervalData(*[None if z is None else z[i0:i1] for z in flat_blocks], data.T, data.rel_error)
+            self.subs.append(_Factored(part, Rf if Rf.dim() == 2 else Rf[i0:i1], algorithm, (i1 - i0,), rank_rtol))
+        self.bounds = bounds
+        s0 = self.subs[0]
+        self.n, self.m, self.p, self.f, self.L, self.d = s0.n, s0.m, s0.p, s0.f, s0.L, s0.d
+        self.use_psi, self.rank_rtol, self.R = s0.use_psi, rank_rtol, R
+        self._synced = False
+
+    # -- batch bookkeeping -------------------------------------------------------------------------------------
+    def _split(self, z, core: int = 2):
+        """Per-chunk views of ``z`` (or ``None``), broadcast to ``(*batch, *core)`` with ``core`` trailing dims."""
+        if z is None:
+            return [None] * len(self.subs)
+        cs = z.shape[z.dim() - core:]
+        zf = z.expand(*self.batch, *cs).reshape(self.batch.numel(), *cs)
+        return [zf[i0:i1] for i0, i1 in zip(self.bounds[:-1], self.bounds[1:])]
+
+    def _join(self, parts):
+        if parts[0] is None:
+            return None
+        z = torch.cat(parts, 0)
+        return z.reshape(*self.batch, *z.shape[1:])
+
+    def _sync(self):
+        """The fixed block's rank decided for the whole batch (its minimum), as :class:`_Factored` does."""
+        if not self._synced:
+            rank = min(s.rank_F for s in self.subs)
+            if rank < self.f:
+                for s in self.subs:
+                    if s.rank_F == self.f:
+                        s._set_rank_F(rank)
+            self._synced = True
+
+    # -- the _Factored interface -------------------------------------------------------------------------------
+    @property
+    def RD(self) -> torch.Tensor:
+        return self._join([s.RD for s in self.subs])
+
+    @property
+    def householder(self):
+        return None if any(s.householder is None for s in self.subs) else True
+
+    @property
+    def rank_F(self) -> int:
+        self._sync()
+        return min(s.rank_F for s in self.subs)
+
+    @property
+    def full_rank_F(self) -> bool:
+        return self.rank_F == self.f
+
+    def detached(self) -> "_Chunked":
+        new = object.__new__(_Chunked)
+        new.__dict__.update(self.__dict__)
+        new.subs = [s.detached() for s in self.subs]
+        return new
+
+    def data_rank(self) -> int:
+        return min(s.data_rank() for s in self.subs)
+
+    def rank_check(self, K0: torch.Tensor, Q: torch.Tensor):
+        # The condition estimate's start drawn for the whole batch, as unchunked.
+        start = _cond_start(self.batch, self.p + self.n * self.m, K0.dtype, K0.device)
+        out = [s.rank_check(k, q, z) for s, k, q, z in
+               zip(self.subs, self._split(K0), self._split(Q), self._split(start))]
+        normal_ok = all(s.normal_ok for s in self.subs)
+        for s in self.subs:
+            s.normal_ok = normal_ok
+        return self._join([o[0] for o in out]), out[0][1], self._join([o[2] for o in out])
+
+    def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
+        self._sync()
+        out = [s.step(k, q, residual) for s, k, q in zip(self.subs, self._split(K), self._split(Q))]
+        return tuple(self._join([o[i] for o in out]) for i in range(4))
+
+    def residual(self, K: torch.Tensor, Q: torch.Tensor, K_next: torch.Tensor) -> torch.Tensor:
+        self._sync()
+        return self._join([s.residual(k, q, kn) for s, k, q, kn in
+                           zip(self.subs, self._split(K), self._split(Q), self._split(K_next))])
+
+    def first_order_error(self, K_prev, K, P, BtP, Q, eta, generator, noise=None) -> torch.Tensor:
+        self._sync()
+        if noise is None:
+            # The draw of the unchunked solver: one (*batch, rows of D) standard normal tensor.
+            D0 = self.subs[0].D
+            noise = torch.randn(*self.batch, D0.shape[-2], generator=generator, dtype=D0.dtype, device=D0.device)
+        parts = [self._split(t) for t in (K_prev, K, P, BtP, Q)] + [self._split(eta, 0), self._split(noise, 1)]
+        return self._join([s.first_order_error(kp, k, p, b, q, e, generator, z)
+                           for s, kp, k, p, b, q, e, z in zip(self.subs, *parts)])
+
+
+def _factor(data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rtol: float):
+    """The factored solver of ``learn``: :class:`_Chunked` for a batch of data whose data matrices exceed
+    ``2 x CHUNK_BYTES`` in all, :class:`_Factored` otherwise."""
+    batch = torch.Size(batch)
+    n, m = data.n, data.m
+    p, nm = n * (n + 1) // 2, n * m
+    d = 2 * p + nm + (nm if algorithm == "alg2" else 0)
+    per = max(data.L, d) * d * data.Ixx.element_size()
+    chunk = max(NORMAL_MIN_BATCH, CHUNK_BYTES // per)
+    if CHUNKING and data.batch_shape == batch and batch.numel() >= 2 * chunk:
+        return _Chunked(data, R, algorithm, batch, rank_rtol, chunk)
+    return _Factored(data, R, algorithm, batch, rank_rtol)
 
 
 _MASKS: dict = {}
@@ -462,14 +603,20 @@ def _upper_mask(d: int, device) -> torch.Tensor:
     return _MASKS[key]
 
 
-def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
+def _cond_start(batch, q: int, dtype, device) -> torch.Tensor:
+    """The random start ``(*batch, q, 1)`` of :func:`_cond_estimate` (a fixed seed: reproducible estimates)."""
+    g = torch.Generator(device=device).manual_seed(2024)
+    return torch.randn(*batch, q, 1, generator=g, dtype=dtype, device=device)
+
+
+def _cond_estimate(Rt: torch.Tensor, iters: int = 8, start: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
     and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the
     default 8 steps within 3e-4 of the exact value on the iteration matrices of the benchmark and the consensus
     network, 1e-6 with 12); ``inf`` for a zero on the diagonal."""
     q = Rt.shape[-1]
-    g = torch.Generator(device=Rt.device).manual_seed(2024)
-    x = torch.randn(*Rt.shape[:-2], q, 1, generator=g, dtype=Rt.dtype, device=Rt.device)
+    # (``start``: the slice of a larger batch's start, for a chunk of that batch, see _Chunked)
+    x = _cond_start(Rt.shape[:-2], q, Rt.dtype, Rt.device) if start is None else start
     y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
@@ -706,7 +853,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     except ShapeError as exc:
         raise ShapeError(f"batch dimensions do not broadcast: data {tuple(data.batch_shape)}, Q "
                          f"{tuple(Q.shape[:-2])}, R {tuple(R.shape[:-2])}, K0 {tuple(K0.shape[:-2])}") from exc
-    fac = _Factored(data, R, algorithm, batch, rank_rtol)
+    fac = _factor(data, R, algorithm, batch, rank_rtol)
     p = fac.p
     K0 = K0.expand(*batch, m, n)
     Q = Q.expand(*batch, n, n)

@@ -187,6 +187,66 @@ def test_batched_learning_equals_loop():
         torch.testing.assert_close(batched.K[i], single.K, rtol=1e-12, atol=1e-12)
 
 
+@pytest.fixture(scope="module")
+def consensus_batch(consensus):
+    """40 explorations of the consensus network (paper camouflage), batch shape (5, 8)."""
+    system, s, K_ref, _, _, _ = consensus
+    probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), seed=3, batch_shape=(5, 8))
+    data = interval_data(simulate(system, s["x0"], dt=s["dt"], n_samples=s["n_samples"], substeps=40, probe=probe,
+                                  camouflage=paper_camouflage(6)))
+    return s, K_ref, data
+
+
+@pytest.mark.parametrize("algorithm", ["reduced", "alg1", "alg2"])
+def test_chunked_batch_equals_unchunked(consensus_batch, monkeypatch, algorithm):
+    # A large batch is solved chunk by chunk (_Chunked): with every chunk on the same least-squares path the
+    # result is the unchunked one bit for bit (the error estimate's draw and the condition estimate's start are
+    # drawn for the whole batch); Algorithm 2's per-chunk fall-back to Householder QR moves it at rounding level.
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")
+    s, K_ref, data = consensus_batch
+    monkeypatch.setattr(L, "CHUNK_BYTES", 1)            # chunks of NORMAL_MIN_BATCH = 16: 40 -> 20 + 20
+    assert isinstance(L._factor(data, s["R"], algorithm, data.batch_shape, L.RANK_RTOL), L._Chunked)
+    kw = dict(algorithm=algorithm, check_stability=algorithm != "alg1")
+    chunked = learn(data, s["Q"], s["R"], s["K0"], **kw)
+    monkeypatch.setattr(L, "CHUNKING", False)
+    whole = learn(data, s["Q"], s["R"], s["K0"], **kw)
+    assert chunked.iterations == whole.iterations and chunked.rank == whole.rank and chunked.cond == whole.cond
+    for name in ("K", "P", "K_history", "P_history", "residual", "K_error_estimate", "ok"):
+        a, b = getattr(chunked, name), getattr(whole, name)
+        assert a.shape == b.shape and a.shape[:2] == (5, 8)
+        if algorithm == "alg2":
+            # (the relative residual is itself at rounding level, ~1e-14: compared absolutely; the error estimate
+            # is here the difference of K and two Newton steps on perturbed data, ~1e-6 of K: a rounding-level
+            # move of K moves it by ~1e-7 relative)
+            atol = 1e-15 if name == "residual" else 1e-10 * float(b.double().abs().max())
+            torch.testing.assert_close(a, b, rtol=1e-5 if name == "K_error_estimate" else 1e-10, atol=atol)
+        else:
+            assert torch.equal(a, b), name
+    if algorithm != "alg1":
+        # and against the independent reference
+        for K in chunked.K.reshape(-1, 6, 6):
+            assert rel(K, K_ref) < CONSENSUS_RTOL
+
+
+def test_chunked_batch_keeps_float32_and_grad(consensus_batch, monkeypatch):
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")
+    s, K_ref, data = consensus_batch
+    monkeypatch.setattr(L, "CHUNK_BYTES", 1)
+    d32 = IntervalData(**{k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in vars(data).items()})
+    res = learn(d32, s["Q"].float(), s["R"].float(), s["K0"].float(), check_stability=False)
+    assert res.K.dtype == res.P.dtype == res.K_error_estimate.dtype == torch.float32
+    grads = []
+    for chunking in (True, False):
+        monkeypatch.setattr(L, "CHUNKING", chunking)
+        Ixx = data.Ixx.clone().requires_grad_()
+        dg = IntervalData(**{**vars(data), "Ixx": Ixx})
+        K = learn(dg, s["Q"], s["R"], s["K0"]).K
+        grads.append(torch.autograd.grad((K * K).sum(), Ixx)[0])
+    assert torch.equal(grads[0], grads[1])
+
+
 def test_gradcheck_through_simulate_and_learn():
     A = torch.tensor([[-1.0, 0.5], [0.2, -2.0]], dtype=T, requires_grad=True)
     B = torch.tensor([[1.0], [0.5]], dtype=T)
