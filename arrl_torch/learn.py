@@ -82,7 +82,7 @@ NORMAL_ACCEPT = 1e-8
 NORMAL_MIN_BATCH = 16
 # A batch whose data matrices D exceed twice this many bytes is solved in chunks of about this size (_Chunked;
 # at least NORMAL_MIN_BATCH problems each), so that a chunk's temporaries stay in the cache.
-CHUNK_BYTES = 2 * 2 ** 20
+CHUNK_BYTES = 4 * 2 ** 20
 CHUNKING = True
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15

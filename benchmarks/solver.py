@@ -24,6 +24,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import multiprocessing as mp
+import resource
 import sys
 import time
 import warnings
@@ -190,28 +191,97 @@ def consensus_data(batch, substeps=10, camouflage=True):
 
 
 def bench_batch(batches, repeat):
-    out = {}
+    """Throughput of ``learn`` (reduced ARRL) on batches of consensus-size explorations, and its limits.
+
+    The batch sizes are timed alternately, round by round (best of the rounds; batch ``b`` runs
+    ``max(1, 64 // b)`` times a round), so that a drift of the machine's speed moves them alike; the CPU time
+    of the runs is split into user and system time (the latter is page faults of fresh allocations; means over
+    the runs) and its best run gives the ratio in CPU time, which other processes' load moves less. In the
+    same rounds, per batch: the data QR ``torch.geqrf(D)`` and one bare K-problem least squares, as the solver
+    runs them (chunk by chunk for a batch it chunks); ``floor = QR + iterations x solve``. Limits (``limits``):
+    the QR's flop count at the machine's GEMM rate (512 x 512 matmul) and at geqrf's measured rate, batch 1
+    split into floor and overhead, and the highest throughput ratio each allows."""
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")     # (the package exports the function under the same name)
+    sets, parts = {}, {}
     for b in batches:
         data, s = consensus_data(b)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t, res = best_of(lambda: learn(data, s["Q"], s["R"], s["K0"], algorithm="reduced"),
-                             repeat if b <= 64 else max(1, repeat // 3))
-        # Per system: the batched data QR and one batched K-problem least squares (the floor of a factored
-        # learner is the first plus iterations x the second).
         Qv, Rv, K0 = _validate(data, s["Q"], s["R"], s["K0"], "reduced")
-        fac = _Factored(data, Rv, "reduced", data.batch_shape)
-        D = fac.D
-        rq = repeat if b <= 64 else 1
-        t_qr, _ = best_of(lambda: torch.geqrf(D), rq)
-        A_bot = fac.matrices(K0.expand(b, *K0.shape[-2:]), Qv.expand(b, *Qv.shape[-2:]))[0][..., fac.f:, :]
-        t_k, _ = best_of(lambda: _bare_solve(A_bot), rq)
-        floor = t_qr + res.iterations * t_k
-        out[b] = dict(wall_s=t, systems_per_s=b / t, iterations=res.iterations, data_qr_s=t_qr,
-                      kproblem_solve_s=t_k, floor_s=floor)
-        print(f"  batch {b:5d}: {t * 1e3:9.2f} ms, {b / t:10.1f} systems/s (data QR {t_qr / b * 1e3:.3f} ms and "
-              f"K-problem solve {t_k / b * 1e3:.3f} ms per system; floor {floor / b * 1e3:.3f} ms per system)",
-              flush=True)
+        fac = L._factor(data, Rv, "reduced", data.batch_shape, L.RANK_RTOL)
+        subs = fac.subs if isinstance(fac, L._Chunked) else [fac]
+        Ds = [sf.D for sf in subs]
+        A_bots = [sf.matrices(K0.expand(*sf.RD.shape[:-2], *K0.shape[-2:]),
+                              Qv.expand(*sf.RD.shape[:-2], *Qv.shape[-2:]))[0][..., sf.f:, :] for sf in subs]
+        sets[b] = (data, s)
+        parts[b] = (Ds, A_bots, len(subs))
+    X = torch.randn(512, 512, dtype=T)
+    best = {b: dict(wall=float("inf"), cpu=float("inf"), qr=float("inf"), k=float("inf")) for b in batches}
+    cpu = {b: [0.0, 0.0, 0] for b in batches}
+    t_gemm = float("inf")
+    res = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for b in batches:                                  # warm-up
+            data, s = sets[b]
+            res[b] = learn(data, s["Q"], s["R"], s["K0"], algorithm="reduced")
+        for _ in range(max(3, repeat // 2)):
+            for b in batches:
+                data, s = sets[b]
+                Ds, A_bots, _ = parts[b]
+                for _ in range(max(1, 64 // b)):
+                    r0 = resource.getrusage(resource.RUSAGE_SELF)
+                    t, res[b] = best_of(lambda: learn(data, s["Q"], s["R"], s["K0"], algorithm="reduced"), 1)
+                    r1 = resource.getrusage(resource.RUSAGE_SELF)
+                    best[b]["wall"] = min(best[b]["wall"], t)
+                    best[b]["cpu"] = min(best[b]["cpu"], r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+                    cpu[b][0] += r1.ru_utime - r0.ru_utime
+                    cpu[b][1] += r1.ru_stime - r0.ru_stime
+                    cpu[b][2] += b
+                    t, _ = best_of(lambda: [torch.geqrf(D) for D in Ds], 1)
+                    best[b]["qr"] = min(best[b]["qr"], t)
+                    t, _ = best_of(lambda: [_bare_solve(A) for A in A_bots], 1)
+                    best[b]["k"] = min(best[b]["k"], t)
+            t, _ = best_of(lambda: X @ X, 3)
+            t_gemm = min(t_gemm, t)
+    gemm = 2 * 512 ** 3 / t_gemm
+    Lr, d = parts[batches[0]][0][0].shape[-2:]
+    qr_flops = 2 * Lr * d * d - 2 * d ** 3 / 3
+    out = {}
+    b1 = min(batches)
+    wall1 = best[b1]["wall"] / b1
+    for b in batches:
+        t, t_qr, t_k, it = best[b]["wall"], best[b]["qr"], best[b]["k"], res[b].iterations
+        floor = t_qr + it * t_k
+        out[b] = dict(wall_s=t, systems_per_s=b / t, iterations=it, chunks=parts[b][2], data_qr_s=t_qr,
+                      kproblem_solve_s=t_k, floor_s=floor,
+                      user_s_per_system=cpu[b][0] / cpu[b][2], system_s_per_system=cpu[b][1] / cpu[b][2],
+                      geqrf_flops_per_s=qr_flops * b / t_qr,
+                      ratio_limit_floor=wall1 / (floor / b), ratio_limit_qr_only=wall1 / (t_qr / b))
+        print(f"  batch {b:5d}: {t * 1e3:9.2f} ms, {b / t:10.1f} systems/s in {parts[b][2]} chunk(s) (data QR "
+              f"{t_qr / b * 1e3:.3f} ms and K-problem solve {t_k / b * 1e3:.3f} ms per system; floor "
+              f"{floor / b * 1e3:.3f} ms per system); CPU per system {cpu[b][0] / cpu[b][2] * 1e3:.3f} ms user, "
+              f"{cpu[b][1] / cpu[b][2] * 1e3:.3f} ms system", flush=True)
+    floor1 = out[b1]["floor_s"] / b1
+    for b in batches:
+        # The same ratio in CPU time (user + system, best run): less moved than the wall time by other processes.
+        out[b]["cpu_s"] = best[b]["cpu"]
+        out[b]["cpu_ratio_over_batch1"] = (best[b1]["cpu"] / b1) / (best[b]["cpu"] / b)
+    qr_gemm = qr_flops / gemm
+    out["limits"] = dict(
+        data_matrix_rows=int(Lr), data_matrix_cols=int(d), qr_flops_per_system=qr_flops, gemm_flops_per_s=gemm,
+        qr_at_gemm_rate_s=qr_gemm, batch1_wall_s=wall1, batch1_floor_s=floor1, batch1_overhead_s=wall1 - floor1,
+        ratio_limit_qr_at_gemm_rate=wall1 / qr_gemm,
+        ratio_limit_floor_best=max(out[b]["ratio_limit_floor"] for b in batches if b != b1),
+        ratio_limit_qr_only_best=max(out[b]["ratio_limit_qr_only"] for b in batches if b != b1))
+    lim = out["limits"]
+    print(f"  limits: the data QR of {Lr} x {d} is {qr_flops / 1e6:.2f} MFLOP per system: "
+          f"{qr_gemm * 1e3:.3f} ms at the GEMM rate ({gemm / 1e9:.1f} GFLOP/s), geqrf runs at "
+          + ", ".join(f"{out[b]['geqrf_flops_per_s'] / 1e9:.1f}" for b in batches)
+          + f" GFLOP/s (batch {', '.join(map(str, batches))}); batch 1 = floor {floor1 * 1e3:.3f} ms + overhead "
+          f"{(wall1 - floor1) * 1e3:.3f} ms; highest ratio over batch 1: floor {lim['ratio_limit_floor_best']:.1f}, "
+          f"data QR alone {lim['ratio_limit_qr_only_best']:.1f}, data QR at the GEMM rate "
+          f"{lim['ratio_limit_qr_at_gemm_rate']:.1f}; in CPU time the ratios are "
+          + ", ".join(f"{out[b]['cpu_ratio_over_batch1']:.2f} (batch {b})" for b in batches if b != b1), flush=True)
     return out
 
 
