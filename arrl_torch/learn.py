@@ -457,9 +457,10 @@ class _Chunked:
     by the allocator instead of being mapped afresh (and page-faulted in) at every call, which is what a batch
     of 1024 consensus-size problems costs unchunked (docs/theory.md, section 5). The batch-wide decisions are
     taken as for the whole batch: the normal equations only when every chunk qualifies, the rank-deficient
-    treatment of the fixed block for every chunk when one chunk needs it, and the error estimate's normal draw
-    once for the whole batch. Per-element results are therefore those of the unchunked solver (bit for bit
-    when every chunk takes the same least-squares path; each chunk falls back to Householder QR on its own)."""
+    treatment of the fixed block for every chunk when one chunk needs it, and the random draws (the error
+    estimate's normal vector, the condition estimate's start) once for the whole batch, then sliced.
+    Per-element results are therefore those of the unchunked solver, bit for bit when every chunk takes the
+    same least-squares path (only the normal equations' fall-back to Householder QR is decided per chunk)."""
 
     def __init__(self, data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rtol: float, chunk: int):
         self.batch = torch.Size(batch)
@@ -517,7 +518,9 @@ class _Chunked:
 
     @property
     def householder(self):
-        return None if any(s.householder is None for s in self.subs) else True
+        """The chunks' Householder factors (a list), or None when a chunk has none (the differentiable path)."""
+        hs = [s.householder for s in self.subs]
+        return None if any(h is None for h in hs) else hs
 
     @property
     def rank_F(self) -> int:
@@ -824,6 +827,9 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     Stability of ``K0`` is decided by a model fitted to the same data (:func:`model_stability`) whenever
     the rank test or the positive-definiteness of ``P_0`` is inconclusive, so a stabilising ``K0`` is not
     refused because the problem is ill-conditioned.
+
+    A batch of data whose data matrices exceed ``2 x CHUNK_BYTES`` (8 MB) is solved chunk by chunk, with the
+    unchunked solver's results (docs/theory.md, section 5, Large batches).
 
     Raises
     ------
