@@ -83,7 +83,7 @@ NORMAL_MIN_BATCH = 16
 # A batch whose data matrices D exceed twice this many bytes is solved in chunks of about this size (_Chunked;
 # at least NORMAL_MIN_BATCH problems each), so that a chunk's temporaries stay in the cache.
 CHUNK_BYTES = 4 * 2 ** 20
-CHUNKING = True
+CHUNKING = True          # False: never chunk (the unchunked reference of tests and benchmarks)
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15
 
