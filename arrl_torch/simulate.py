@@ -915,6 +915,9 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
         u0_all is not None and u0_all.requires_grad)
     W4 = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
     a_idx, b_idx = sym_pairs(n, device)
+    if not grad and not record_stages and blocks[0][2].kind != "general":
+        return _run_tiles_fast(B, K, x, noise, None if sines is None else (sines.amp, sines.freq, sines.phase),
+                               u0_all, blocks, t0, dt, S, sub, h, Bt, Bc, integrals, W4, a_idx, b_idx)
     out = _TileOutputs(grad, Bt)
     work: dict = {}                                        # tile buffers reused from tile to tile (no autograd)
     for b0 in range(0, Bt, Bc):
@@ -962,6 +965,203 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             out.put("U0", b0, S, sines.values(t0 + S * dt, 1).transpose(1, 2), S + 1)
         elif u0_all is not None:
             out.put("U0", b0, S, u0_all[b0:b1, :, -1:].transpose(1, 2), S + 1)
+    return {k: out.join(k) for k in ("X", "U0", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi", "rx", "ru", "rpsi")}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The tiles without autograd: every stage value written once into buffers kept for the whole run
+# --------------------------------------------------------------------------------------------------------------
+# The same RK4 as the tiles above (same stages, weights and maps; equal to rounding), organised so that a tile of
+# (systems x samples) costs a dozen large operations and allocates nothing: the probe of a chunk of systems is
+# formed on the whole stage grid at once (one product per system and channel, anchors x table), the stage offsets
+# of every step are one product with the step's input map (the probe values at the step's three grid times -> the
+# offsets q_2, q_3, q_4 of stages 2-4 and the step's offset c, B folded in), the stage arguments are written in place
+# into a system-major stage buffer, and each pair's integrals are two batched products with RK4's weights (and
+# w f(t)) folded into one left factor. docs/theory.md, section 4.
+
+
+def _trig_steps(w: torch.Tensor, count: int):
+    """``cos(w i), sin(w i)`` for ``i < count`` (``w : (...)`` -> two ``(..., count)``) with ``2 sqrt(count)`` sines and
+    cosines: ``i = i0 + R i1`` and one angle addition (a few ulps from the direct values)."""
+    R = max(1, math.isqrt(max(count - 1, 0)) + 1)
+    R1 = -(-count // R)
+    ar = lambda k, s: s * torch.arange(k, dtype=w.dtype, device=w.device)      # noqa: E731
+    a0, a1 = w.unsqueeze(-1) * ar(R, 1), w.unsqueeze(-1) * ar(R1, R)
+    c0, s0, c1, s1 = torch.cos(a0), torch.sin(a0), torch.cos(a1), torch.sin(a1)
+    c0, s0, c1, s1 = c0.unsqueeze(-2), s0.unsqueeze(-2), c1.unsqueeze(-1), s1.unsqueeze(-1)
+    c = (c1 * c0 - s1 * s0).flatten(-2)[..., :count]
+    s = (s1 * c0 + c1 * s0).flatten(-2)[..., :count]
+    return c, s
+
+
+def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, out: Optional[torch.Tensor] = None):
+    """A sum of sines ``(nb, m, k)`` on the whole grid ``t0 + delta g``, ``g < G``: ``(nb, m, A J)`` (the first ``G``
+    columns are the grid), by angle addition from anchors ``g = a J`` (``A = ceil(G / J)``) and a table of
+    ``r delta``, ``r < J``: ``sin(theta_a + w r delta) = sin(theta_a) cos(w r delta) + cos(theta_a) sin(w r delta)``,
+    one ``(A x 2k)(2k x J)`` product per system and channel."""
+    nb, m, k = freq.shape
+    A = -(-G // J)
+    ct, st = _trig_steps(freq * delta, J)                                       # (nb, m, k, J)
+    table = torch.cat([ct, st], -2)                                             # (nb, m, 2k, J)
+    ca, sa = _trig_steps(freq * (delta * J), A)                                 # (nb, m, k, A)
+    th = freq * t0 + phase
+    s, c = (amp * torch.sin(th)).unsqueeze(-1), (amp * torch.cos(th)).unsqueeze(-1)
+    anchors = torch.cat([s * ca + c * sa, c * ca - s * sa], -2)                 # (nb, m, 2k, A)
+    if out is not None:
+        out = out.view(nb * m, A, J)
+    vals = torch.bmm(anchors.reshape(nb * m, 2 * k, A).transpose(1, 2), table.reshape(nb * m, 2 * k, J), out=out)
+    return vals.view(nb, m, A * J)
+
+
+def _input_maps(maps: "_BlockMaps", E: torch.Tensor, h: float) -> torch.Tensor:
+    """``(N, 3 q, 4 n)``: the map from the inputs ``(v(t_k), v(t_k + h/2), v(t_k + h))`` of each step (``E v`` enters
+    ``dx/dt``, ``E : (n, q)``) to the stage offsets and the step offset ``[q_2, q_3, q_4, c]`` of RK4; with
+    ``E = I`` and the three inputs equal (a noise value held over the step) the maps of the three add up."""
+    MhT, M1T = maps.MhT, maps.M1T                                               # (N, n, n), x' M' convention
+    N, n = MhT.shape[0], MhT.shape[-1]
+    q = E.shape[-1]
+    Z = E.new_zeros(q, n)
+    ET = E.transpose(0, 1)
+    # the inputs as rows: v0 -> block 0, vh -> block 1, v1 -> block 2 of the 3 q rows
+    b0 = torch.cat([ET, Z, Z], 0).expand(N, 3 * q, n)
+    bh = torch.cat([Z, ET, Z], 0).expand(N, 3 * q, n)
+    b1 = torch.cat([Z, Z, ET], 0).expand(N, 3 * q, n)
+    q2 = (h / 2) * b0
+    k2 = torch.baddbmm(bh, q2, MhT)
+    q3 = (h / 2) * k2
+    k3 = torch.baddbmm(bh, q3, MhT)
+    q4 = h * k3
+    k4 = torch.baddbmm(b1, q4, M1T)
+    c = (h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)
+    return torch.cat([q2, q3, q4, c], -1)                                       # (N, 3 q, 4 n)
+
+
+def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt: float, S: int, sub: int, h: float,
+                    Bt: int, Bc: int, integrals: bool, W4, a_idx, b_idx) -> dict:
+    """The tile loop of :func:`_simulate_tiled` without autograd and without a stage record, for no, constant or
+    scalar camouflage (``blocks``' kinds). Same outputs."""
+    n, m = B.shape
+    dtype, device = B.dtype, B.device
+    G_all = 2 * S * sub + 1
+    kind = blocks[0][2].kind
+    C = 2 * (n + 1) if kind == "scalar" else n + 1                # left factor: [w y, w] (and [w f y, w f])
+    has_u0 = probe_params is not None or u0_all is not None
+    eye_n = torch.eye(n, dtype=dtype, device=device)
+    for _, _, mp in blocks:                                        # the input maps of every block, built once
+        mp.Wu = _input_maps(mp, B, h) if has_u0 else None
+        mp.Ww = _input_maps(mp, eye_n, h).view(-1, 3, n, 4 * n).sum(1) if noise is not None else None
+    F0T = None if kind == "none" else blocks[0][2].F0.transpose(0, 1)
+    F0_eye = F0T is not None and F0T.shape[0] == F0T.shape[1] and bool(torch.equal(F0T, eye_n))
+    KT = None if K is None else K.transpose(0, 1)
+    out = _TileOutputs(False, Bt)
+    work: dict = {}
+
+    def buf(name, *shape):
+        v = work.get((name, shape))
+        if v is None:
+            v = work[(name, shape)] = torch.empty(shape, dtype=dtype, device=device)
+        return v
+
+    J = _SINE_TABLE
+    for b0 in range(0, Bt, Bc):
+        b1 = min(Bt, b0 + Bc)
+        nb = b1 - b0
+        U0 = None                                                   # (nb, G_all, m): the probe on the stage grid
+        if probe_params is not None:
+            amp, freq, phase = (v[b0:b1] for v in probe_params)
+            A = -(-G_all // J)
+            vals = _sines_on_grid(amp, freq, phase, t0, h / 2, G_all, J, out=buf("sines", nb * m * A * J))
+            U0 = buf("U0", nb, G_all, m)
+            U0.copy_(vals[..., :G_all].transpose(1, 2))
+        elif u0_all is not None:
+            U0 = buf("U0", nb, G_all, m)
+            U0.copy_(u0_all[b0:b1].transpose(1, 2))
+        if U0 is not None:
+            out.put("U0", b0, 0, U0[:, ::2 * sub], S + 1)
+        xb = x[b0:b1]
+        for s0, L, maps in blocks:
+            N, P = L * sub, nb * L
+            g0 = 2 * s0 * sub
+            # stage buffer, system-major: stage i of step j of sample l of system b
+            Y = buf("Y", nb, L, sub, 4, n)
+            Ystep = Y.view(nb, N, 4 * n).transpose(0, 1)                            # (N, nb, 4n)
+            qc = None
+            if U0 is not None:                                                     # [q2 q3 q4 c] of every step
+                win = U0.as_strided((N, nb, 3 * m), (2 * m, G_all * m, 1), U0.storage_offset() + g0 * m)
+                qc = torch.bmm(win, maps.Wu, out=buf("qc", N, nb, 4 * n))
+            if noise is not None:
+                wn = noise[b0:b1, s0 * sub:s0 * sub + N].transpose(0, 1)              # (N, nb, n)
+                qc = (torch.bmm(wn, maps.Ww, out=buf("qc", N, nb, 4 * n)) if qc is None
+                      else qc.baddbmm_(wn, maps.Ww))
+            c = None if qc is None else qc.view(L, sub, nb, 4 * n)[..., 3 * n:]     # (L, sub, nb, n)
+            # sample to sample: x_{l+1} = x_l Pc_l' + rc_l (rc: the substeps' offsets composed)
+            rc = None
+            if c is not None:
+                rc = c[:, 0]
+                for j in range(1, sub):
+                    rc = torch.baddbmm(c[:, j], rc, maps.PhiT[:, j])
+            X0 = Y[:, :, 0, 0, :]                                                  # (nb, L, n), step 0 of each sample
+            X0[:, 0].copy_(xb)
+            for l in range(L):
+                xn = X0[:, l + 1] if l + 1 < L else buf("xnext", nb, n)
+                if rc is None:
+                    torch.mm(X0[:, l], maps.PcT[l], out=xn)
+                else:
+                    torch.addmm(rc[l], X0[:, l], maps.PcT[l], out=xn)
+            xb = xn.clone() if L > 0 else xb
+            out.put("X", b0, s0, X0, S + 1)
+            # the substeps: x_{j+1} = x_j Phi_j' + c_j, written as stage 1 of each step
+            Ys = Y.permute(1, 2, 3, 0, 4)                                          # (L, sub, 4, nb, n)
+            for j in range(1, sub):
+                if c is None:
+                    torch.bmm(Ys[:, j - 1, 0], maps.PhiT[:, j - 1], out=Ys[:, j, 0])
+                else:
+                    torch.baddbmm(c[:, j - 1], Ys[:, j - 1, 0], maps.PhiT[:, j - 1], out=Ys[:, j, 0])
+            if not integrals:
+                continue
+            # stages 2-4: y = x P' + q
+            PT = maps.PT.reshape(N, n, 3 * n)
+            if qc is None:
+                torch.bmm(Ystep[..., :n], PT, out=Ystep[..., n:])
+            else:
+                torch.baddbmm(qc[..., :3 * n], Ystep[..., :n], PT, out=Ystep[..., n:])
+            # left factor [w y, w (, w f y, w f)] per stage
+            Lf = work.get(("Lf", nb, L))
+            if Lf is None:
+                Lf = work[("Lf", nb, L)] = torch.empty(nb, L, sub, 4, C, dtype=dtype, device=device)
+                Lf[..., n].copy_(W4)
+            torch.mul(Y, W4[:, None], out=Lf[..., :n])
+            if kind == "scalar":
+                torch.mul(Lf[..., :n + 1], maps.f_stage[..., None], out=Lf[..., n + 1:])
+            Lt = Lf.view(P, 4 * sub, C).transpose(1, 2)
+            Gm = torch.bmm(Lt, Y.view(P, 4 * sub, n), out=buf("G", P, C, n)).view(nb, L, C, n)
+            YY, Ix = Gm[..., :n, :], Gm[..., n, :]
+            out.put("Ixx", b0, s0, YY[..., a_idx, b_idx], S)
+            out.put("Ix", b0, s0, Ix, S)
+            if kind == "scalar":
+                Yf, Ifx = Gm[..., n + 1:2 * n + 1, :], Gm[..., 2 * n + 1, :]
+            elif kind == "const":
+                Yf, Ifx = YY, Ix
+            if kind != "none":
+                out.put("Ixpsi", b0, s0, Yf if F0_eye else _mm(Yf, F0T), S)
+                out.put("Ipsi", b0, s0, Ifx if F0_eye else _mm(Ifx, F0T), S)
+            if U0 is not None:                                                     # the probe at the stages
+                Ub = buf("Ub", nb, L, sub, 4, m)
+                base = U0.storage_offset() + g0 * m
+                st = (G_all * m, 2 * sub * m, 2 * m, m, 1)
+                Ub[..., :2, :].copy_(U0.as_strided((nb, L, sub, 2, m), st, base))    # grid 2j, 2j + 1
+                Ub[..., 2:, :].copy_(U0.as_strided((nb, L, sub, 2, m), st, base + m))  # grid 2j + 1, 2j + 2
+                GU = torch.bmm(Lt[:, :n + 1], Ub.view(P, 4 * sub, m), out=buf("GU", P, n + 1, m)).view(nb, L, n + 1, m)
+                Ixu, Iu = GU[..., :n, :], GU[..., n, :]
+                if KT is not None:
+                    Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
+            elif KT is not None:
+                Ixu, Iu = -_mm(YY, KT), -_mm(Ix, KT)
+            else:
+                Ixu, Iu = YY.new_zeros(nb, L, n, m), YY.new_zeros(nb, L, m)
+            out.put("Ixu", b0, s0, Ixu, S)
+            out.put("Iu", b0, s0, Iu, S)
+        out.put("X", b0, S, xb.unsqueeze(1), S + 1)
     return {k: out.join(k) for k in ("X", "U0", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi", "rx", "ru", "rpsi")}
 
 
