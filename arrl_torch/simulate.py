@@ -777,8 +777,9 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # docs/theory.md, section 4, and benchmarks/simulation.py.
 
 _TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
-_TILE_SYSTEMS = 128                  # systems per tile, at most
-_SINE_TABLE = 32                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+_TILE_SYSTEMS = 32                   # systems per tile, at most
+_SINE_TABLE = 64                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+_SINE_GROUP = 8                      # systems whose probe is formed at once (tiles without autograd)
 
 
 def _shared_maps(system, K, camouflage) -> bool:
@@ -981,35 +982,46 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
 
 
 def _trig_steps(w: torch.Tensor, count: int):
-    """``cos(w i), sin(w i)`` for ``i < count`` (``w : (...)`` -> two ``(..., count)``) with ``2 sqrt(count)`` sines and
-    cosines: ``i = i0 + R i1`` and one angle addition (a few ulps from the direct values)."""
+    """``cos(w i), sin(w i)`` for ``i < count``, ``w : (...)`` -> two ``(count, ...)`` (the steps lead, so every
+    product below broadcasts over leading dims), from ``2 sqrt(count)`` cosines and sines: ``i = i0 + R i1`` and one
+    angle addition (a few ulps from the direct values)."""
     R = max(1, math.isqrt(max(count - 1, 0)) + 1)
     R1 = -(-count // R)
-    ar = lambda k, s: s * torch.arange(k, dtype=w.dtype, device=w.device)      # noqa: E731
-    a0, a1 = w.unsqueeze(-1) * ar(R, 1), w.unsqueeze(-1) * ar(R1, R)
-    c0, s0, c1, s1 = torch.cos(a0), torch.sin(a0), torch.cos(a1), torch.sin(a1)
-    c0, s0, c1, s1 = c0.unsqueeze(-2), s0.unsqueeze(-2), c1.unsqueeze(-1), s1.unsqueeze(-1)
-    c = (c1 * c0 - s1 * s0).flatten(-2)[..., :count]
-    s = (s1 * c0 + c1 * s0).flatten(-2)[..., :count]
+    ar = lambda k, s: (s * torch.arange(k, dtype=w.dtype, device=w.device)).view(k, *([1] * w.dim()))  # noqa: E731
+    a0, a1 = ar(R, 1) * w, ar(R1, R) * w                                       # (R, ...), (R1, ...)
+    c0, s0, c1, s1 = torch.cos(a0), torch.sin(a0), torch.cos(a1).unsqueeze(1), torch.sin(a1).unsqueeze(1)
+    c = (c1 * c0).sub_(s1 * s0).flatten(0, 1)[:count]                          # (R1 R, ...)
+    s = (s1 * c0).add_(c1 * s0).flatten(0, 1)[:count]
     return c, s
 
 
-def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, out: Optional[torch.Tensor] = None):
+def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, work: dict):
     """A sum of sines ``(nb, m, k)`` on the whole grid ``t0 + delta g``, ``g < G``: ``(nb, m, A J)`` (the first ``G``
     columns are the grid), by angle addition from anchors ``g = a J`` (``A = ceil(G / J)``) and a table of
     ``r delta``, ``r < J``: ``sin(theta_a + w r delta) = sin(theta_a) cos(w r delta) + cos(theta_a) sin(w r delta)``,
-    one ``(A x 2k)(2k x J)`` product per system and channel."""
+    one ``(A x 2k)(2k x J)`` product per system and channel. The table, the anchors and the values are written into
+    buffers kept in ``work``."""
     nb, m, k = freq.shape
     A = -(-G // J)
-    ct, st = _trig_steps(freq * delta, J)                                       # (nb, m, k, J)
-    table = torch.cat([ct, st], -2)                                             # (nb, m, 2k, J)
-    ca, sa = _trig_steps(freq * (delta * J), A)                                 # (nb, m, k, A)
+
+    def buf(name, *shape):
+        v = work.get((name, shape))
+        if v is None:
+            v = work[(name, shape)] = freq.new_empty(shape)
+        return v
+
+    ct, st = _trig_steps(freq * delta, J)                                       # (J, nb, m, k)
+    table = buf("table", nb, m, J, 2 * k)
+    table[..., :k].copy_(ct.permute(1, 2, 0, 3))
+    table[..., k:].copy_(st.permute(1, 2, 0, 3))
+    ca, sa = _trig_steps(freq * (delta * J), A)                                 # (A, nb, m, k)
     th = freq * t0 + phase
-    s, c = (amp * torch.sin(th)).unsqueeze(-1), (amp * torch.cos(th)).unsqueeze(-1)
-    anchors = torch.cat([s * ca + c * sa, c * ca - s * sa], -2)                 # (nb, m, 2k, A)
-    if out is not None:
-        out = out.view(nb * m, A, J)
-    vals = torch.bmm(anchors.reshape(nb * m, 2 * k, A).transpose(1, 2), table.reshape(nb * m, 2 * k, J), out=out)
+    s, c = amp * torch.sin(th), amp * torch.cos(th)
+    anchors = buf("anchors", nb, m, A, 2 * k)
+    anchors[..., :k].copy_((s * ca).add_(c * sa).permute(1, 2, 0, 3))          # amp sin(theta_a)
+    anchors[..., k:].copy_((c * ca).sub_(s * sa).permute(1, 2, 0, 3))          # amp cos(theta_a)
+    vals = torch.bmm(anchors.view(nb * m, A, 2 * k), table.view(nb * m, J, 2 * k).transpose(1, 2),
+                     out=buf("sines", nb * m, A, J))
     return vals.view(nb, m, A * J)
 
 
@@ -1047,9 +1059,12 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
     C = 2 * (n + 1) if kind == "scalar" else n + 1                # left factor: [w y, w] (and [w f y, w f])
     has_u0 = probe_params is not None or u0_all is not None
     eye_n = torch.eye(n, dtype=dtype, device=device)
-    for _, _, mp in blocks:                                        # the input maps of every block, built once
-        mp.Wu = _input_maps(mp, B, h) if has_u0 else None
-        mp.Ww = _input_maps(mp, eye_n, h).view(-1, 3, n, 4 * n).sum(1) if noise is not None else None
+    for _, L, mp in blocks:                      # the maps of every block in substep-major order (j, l), built once
+        jl = lambda v: v.reshape(L, sub, *v.shape[1:]).transpose(0, 1).contiguous()   # noqa: E731
+        mp.Wu = jl(_input_maps(mp, B, h)) if has_u0 else None                           # (sub, L, 3m, 4n)
+        mp.Ww = jl(_input_maps(mp, eye_n, h).view(-1, 3, n, 4 * n).sum(1)) if noise is not None else None
+        mp.PhiTj = mp.PhiT.transpose(0, 1).contiguous()                                # (sub, L, n, n)
+        mp.PTj = mp.PT.transpose(0, 1).reshape(L * sub, n, 3 * n)                       # (sub L, n, 3n)
     F0T = None if kind == "none" else blocks[0][2].F0.transpose(0, 1)
     F0_eye = F0T is not None and F0T.shape[0] == F0T.shape[1] and bool(torch.equal(F0T, eye_n))
     KT = None if K is None else K.transpose(0, 1)
@@ -1067,12 +1082,13 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
         b1 = min(Bt, b0 + Bc)
         nb = b1 - b0
         U0 = None                                                   # (nb, G_all, m): the probe on the stage grid
-        if probe_params is not None:
-            amp, freq, phase = (v[b0:b1] for v in probe_params)
-            A = -(-G_all // J)
-            vals = _sines_on_grid(amp, freq, phase, t0, h / 2, G_all, J, out=buf("sines", nb * m * A * J))
+        if probe_params is not None:                               # in groups: small temporaries (no page faults)
             U0 = buf("U0", nb, G_all, m)
-            U0.copy_(vals[..., :G_all].transpose(1, 2))
+            for g0 in range(0, nb, _SINE_GROUP):
+                g1 = min(nb, g0 + _SINE_GROUP)
+                amp, freq, phase = (v[b0 + g0:b0 + g1] for v in probe_params)
+                vals = _sines_on_grid(amp, freq, phase, t0, h / 2, G_all, J, work)
+                U0[g0:g1].copy_(vals[..., :G_all].transpose(1, 2))
         elif u0_all is not None:
             U0 = buf("U0", nb, G_all, m)
             U0.copy_(u0_all[b0:b1].transpose(1, 2))
@@ -1082,49 +1098,61 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
         for s0, L, maps in blocks:
             N, P = L * sub, nb * L
             g0 = 2 * s0 * sub
-            # stage buffer, system-major: stage i of step j of sample l of system b
-            Y = buf("Y", nb, L, sub, 4, n)
-            Ystep = Y.view(nb, N, 4 * n).transpose(0, 1)                            # (N, nb, 4n)
+            # the tile runs substep-major (j, l): every product writes a contiguous buffer (a strided out= would
+            # fall back to one small product per batch element)
             qc = None
             if U0 is not None:                                                     # [q2 q3 q4 c] of every step
-                win = U0.as_strided((N, nb, 3 * m), (2 * m, G_all * m, 1), U0.storage_offset() + g0 * m)
-                qc = torch.bmm(win, maps.Wu, out=buf("qc", N, nb, 4 * n))
+                qc = buf("qc", sub, L, nb, 4 * n)
+                for j in range(sub):
+                    win = U0.as_strided((L, nb, 3 * m), (2 * sub * m, G_all * m, 1),
+                                        U0.storage_offset() + (g0 + 2 * j) * m)
+                    torch.bmm(win, maps.Wu[j], out=qc[j])
             if noise is not None:
-                wn = noise[b0:b1, s0 * sub:s0 * sub + N].transpose(0, 1)              # (N, nb, n)
-                qc = (torch.bmm(wn, maps.Ww, out=buf("qc", N, nb, 4 * n)) if qc is None
-                      else qc.baddbmm_(wn, maps.Ww))
-            c = None if qc is None else qc.view(L, sub, nb, 4 * n)[..., 3 * n:]     # (L, sub, nb, n)
+                wn = noise[b0:b1, s0 * sub:s0 * sub + N].view(nb, L, sub, n).permute(2, 1, 0, 3)  # (sub, L, nb, n)
+                if qc is None:
+                    qc = buf("qc", sub, L, nb, 4 * n)
+                    for j in range(sub):
+                        torch.bmm(wn[j], maps.Ww[j], out=qc[j])
+                else:
+                    for j in range(sub):
+                        qc[j].baddbmm_(wn[j], maps.Ww[j])
+            c = None if qc is None else qc[..., 3 * n:]                            # (sub, L, nb, n)
             # sample to sample: x_{l+1} = x_l Pc_l' + rc_l (rc: the substeps' offsets composed)
             rc = None
             if c is not None:
-                rc = c[:, 0]
+                rc = c[0]
                 for j in range(1, sub):
-                    rc = torch.baddbmm(c[:, j], rc, maps.PhiT[:, j])
-            X0 = Y[:, :, 0, 0, :]                                                  # (nb, L, n), step 0 of each sample
-            X0[:, 0].copy_(xb)
+                    rc = torch.baddbmm(c[j], rc, maps.PhiTj[j])
+            xs = buf("xs", sub, L, nb, n)                                          # step starts, (j, l, b)
+            xs[0, 0].copy_(xb)
+            xnext = buf("xnext", nb, n)
             for l in range(L):
-                xn = X0[:, l + 1] if l + 1 < L else buf("xnext", nb, n)
+                xn = xs[0, l + 1] if l + 1 < L else xnext
                 if rc is None:
-                    torch.mm(X0[:, l], maps.PcT[l], out=xn)
+                    torch.mm(xs[0, l], maps.PcT[l], out=xn)
                 else:
-                    torch.addmm(rc[l], X0[:, l], maps.PcT[l], out=xn)
-            xb = xn.clone() if L > 0 else xb
-            out.put("X", b0, s0, X0, S + 1)
-            # the substeps: x_{j+1} = x_j Phi_j' + c_j, written as stage 1 of each step
-            Ys = Y.permute(1, 2, 3, 0, 4)                                          # (L, sub, 4, nb, n)
+                    torch.addmm(rc[l], xs[0, l], maps.PcT[l], out=xn)
+            xb = xnext.clone()
+            out.put("X", b0, s0, xs[0].transpose(0, 1), S + 1)
+            # the substeps: x_{j+1} = x_j Phi_j' + c_j
             for j in range(1, sub):
                 if c is None:
-                    torch.bmm(Ys[:, j - 1, 0], maps.PhiT[:, j - 1], out=Ys[:, j, 0])
+                    torch.bmm(xs[j - 1], maps.PhiTj[j - 1], out=xs[j])
                 else:
-                    torch.baddbmm(c[:, j - 1], Ys[:, j - 1, 0], maps.PhiT[:, j - 1], out=Ys[:, j, 0])
+                    torch.baddbmm(c[j - 1], xs[j - 1], maps.PhiTj[j - 1], out=xs[j])
             if not integrals:
                 continue
-            # stages 2-4: y = x P' + q
-            PT = maps.PT.reshape(N, n, 3 * n)
+            # stages 2-4: y = x P' + q, then the stage buffer, system-major: stage i of step j of sample l of system b
+            x2 = xs.view(N, nb, n)
+            y234 = buf("y234", N, nb, 3 * n)
             if qc is None:
-                torch.bmm(Ystep[..., :n], PT, out=Ystep[..., n:])
+                torch.bmm(x2, maps.PTj, out=y234)
             else:
-                torch.baddbmm(qc[..., :3 * n], Ystep[..., :n], PT, out=Ystep[..., n:])
+                torch.baddbmm(qc.view(N, nb, 4 * n)[..., :3 * n], x2, maps.PTj, out=y234)
+            Y = buf("Y", nb, L, sub, 4, n)
+            Yp = Y.permute(2, 1, 0, 3, 4)                                          # (sub, L, nb, 4, n)
+            Yp[..., 0, :].copy_(xs)
+            Yp[..., 1:, :].copy_(y234.view(sub, L, nb, 3, n))
             # left factor [w y, w (, w f y, w f)] per stage
             Lf = work.get(("Lf", nb, L))
             if Lf is None:
