@@ -777,7 +777,7 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # docs/theory.md, section 4, and benchmarks/simulation.py.
 
 _TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
-_TILE_SYSTEMS = 32                   # systems per tile, at most
+_TILE_SYSTEMS = 64                   # systems per tile, at most
 _SINE_TABLE = 64                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
 _SINE_GROUP = 8                      # systems whose probe is formed at once (tiles without autograd)
 

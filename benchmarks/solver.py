@@ -225,16 +225,23 @@ def _vm_kb(field):
 
 
 def _sim_worker(batch, substeps, threads, q):
+    import resource
     set_threads(threads)
     before = _vm_kb("VmRSS")
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     t = time.perf_counter()
     consensus_data(batch, substeps)
     wall = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
     peak = _vm_kb("VmHWM")
-    q.put(dict(wall_s=wall, peak_rss_mb=peak / 1024, rss_growth_mb=(peak - before) / 1024))
+    q.put(dict(wall_s=wall, user_s=r1.ru_utime - r0.ru_utime, sys_s=r1.ru_stime - r0.ru_stime,
+               minor_faults=r1.ru_minflt - r0.ru_minflt, peak_rss_mb=peak / 1024, rss_growth_mb=(peak - before) / 1024))
 
 
 def bench_simulation(batches, substeps, threads):
+    """The consensus exploration (``consensus_data``) at each batch size, each in a fresh spawned process (its
+    first call: no warm-up, as a study sees it): wall, user and system CPU time, minor page faults (first touches
+    of fresh memory) and the process's peak resident memory."""
     out = {}
     ctx = mp.get_context("spawn")
     for b in batches:
@@ -245,7 +252,11 @@ def bench_simulation(batches, substeps, threads):
         proc.join()
         out[b] = res
         print(f"  simulate consensus exploration (200 samples x {substeps} sub-steps), batch {b:5d}: "
-              f"{res['wall_s']:.2f} s, peak RSS {res['peak_rss_mb']:.0f} MB", flush=True)
+              f"{res['wall_s']:.2f} s (user {res['user_s']:.2f} s, system {res['sys_s']:.2f} s, "
+              f"{res['minor_faults']} minor page faults), peak RSS {res['peak_rss_mb']:.0f} MB", flush=True)
+    if len(out) > 1:
+        b_lo, b_hi = min(out), max(out)
+        print(f"  batch {b_hi} / batch {b_lo}: {out[b_hi]['wall_s'] / out[b_lo]['wall_s']:.1f}x wall", flush=True)
     return out
 
 
