@@ -916,7 +916,9 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
         u0_all is not None and u0_all.requires_grad)
     W4 = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
     a_idx, b_idx = sym_pairs(n, device)
-    if not grad and not record_stages and blocks[0][2].kind != "general":
+    # the in-place tiles pay for their input maps (a 3m x 4n matrix per step, built once per run) from a quarter
+    # of a tile of systems on; a single exploration keeps the tiles below (measured: docs/theory.md, section 4)
+    if not grad and not record_stages and blocks[0][2].kind != "general" and 4 * Bt >= _TILE_SYSTEMS:
         return _run_tiles_fast(B, K, x, noise, None if sines is None else (sines.amp, sines.freq, sines.phase),
                                u0_all, blocks, t0, dt, S, sub, h, Bt, Bc, integrals, W4, a_idx, b_idx)
     out = _TileOutputs(grad, Bt)
@@ -1025,27 +1027,37 @@ def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, wo
     return vals.view(nb, m, A * J)
 
 
-def _input_maps(maps: "_BlockMaps", E: torch.Tensor, h: float) -> torch.Tensor:
-    """``(N, 3 q, 4 n)``: the map from the inputs ``(v(t_k), v(t_k + h/2), v(t_k + h))`` of each step (``E v`` enters
-    ``dx/dt``, ``E : (n, q)``) to the stage offsets and the step offset ``[q_2, q_3, q_4, c]`` of RK4; with
-    ``E = I`` and the three inputs equal (a noise value held over the step) the maps of the three add up."""
-    MhT, M1T = maps.MhT, maps.M1T                                               # (N, n, n), x' M' convention
-    N, n = MhT.shape[0], MhT.shape[-1]
-    q = E.shape[-1]
-    Z = E.new_zeros(q, n)
-    ET = E.transpose(0, 1)
-    # the inputs as rows: v0 -> block 0, vh -> block 1, v1 -> block 2 of the 3 q rows
-    b0 = torch.cat([ET, Z, Z], 0).expand(N, 3 * q, n)
-    bh = torch.cat([Z, ET, Z], 0).expand(N, 3 * q, n)
-    b1 = torch.cat([Z, Z, ET], 0).expand(N, 3 * q, n)
-    q2 = (h / 2) * b0
-    k2 = torch.baddbmm(bh, q2, MhT)
+def _input_maps(MhT: torch.Tensor, M1T: torch.Tensor, E: torch.Tensor, h: float) -> torch.Tensor:
+    """``(..., 3 q, 4 n)``: the map from the inputs ``[v(t_k), v(t_k + h/2), v(t_k + h)]`` of a step (row vectors;
+    ``E v`` enters ``dx/dt``, ``E : (n, q)``) to the stage offsets and the step offset ``[q_2, q_3, q_4, c]`` of RK4
+    for ``x' = M x + E v``, ``MhT, M1T : (..., n, n)`` the transposed ``M`` at ``t_k + h/2`` and ``t_k + h``. RK4's
+    recursion ``q_2 = h/2 b_0``, ``k_2 = M_h q_2 + b_h``, ``q_3 = h/2 k_2``, ``k_3 = M_h q_3 + b_h``, ``q_4 = h k_3``,
+    ``k_4 = M_1 q_4 + b_1``, ``c = h/6 (b_0 + 2 k_2 + 2 k_3 + k_4)`` applied to each input alone (its zero blocks
+    are not formed)."""
+    ET = E.transpose(0, 1)                                                      # (q, n)
+    q, n = ET.shape
+    # v(t_k) alone
+    q2 = (h / 2) * ET
+    k2 = torch.matmul(q2, MhT)
     q3 = (h / 2) * k2
-    k3 = torch.baddbmm(bh, q3, MhT)
+    k3 = torch.matmul(q3, MhT)
     q4 = h * k3
-    k4 = torch.baddbmm(b1, q4, M1T)
-    c = (h / 6) * (b0 + 2 * k2 + 2 * k3 + k4)
-    return torch.cat([q2, q3, q4, c], -1)                                       # (N, 3 q, 4 n)
+    c0 = (h / 6) * (ET + 2 * k2 + 2 * k3 + torch.matmul(q4, M1T))
+    # v(t_k + h/2) alone: k_2 = E v
+    q3h = (h / 2) * ET
+    k3h = torch.matmul(q3h, MhT) + ET
+    q4h = h * k3h
+    ch = (h / 6) * (2 * ET + 2 * k3h + torch.matmul(q4h, M1T))
+    W = MhT.new_zeros(*MhT.shape[:-2], 3 * q, 4 * n)
+    W[..., :q, :n] = q2
+    W[..., :q, n:2 * n] = q3
+    W[..., q:2 * q, n:2 * n] = q3h
+    W[..., :q, 2 * n:3 * n] = q4
+    W[..., q:2 * q, 2 * n:3 * n] = q4h
+    W[..., :q, 3 * n:] = c0
+    W[..., q:2 * q, 3 * n:] = ch
+    W[..., 2 * q:, 3 * n:] = (h / 6) * ET                                     # v(t_k + h) alone: k_4 = E v
+    return W
 
 
 def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt: float, S: int, sub: int, h: float,
@@ -1061,8 +1073,9 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
     eye_n = torch.eye(n, dtype=dtype, device=device)
     for _, L, mp in blocks:                      # the maps of every block in substep-major order (j, l), built once
         jl = lambda v: v.reshape(L, sub, *v.shape[1:]).transpose(0, 1).contiguous()   # noqa: E731
-        mp.Wu = jl(_input_maps(mp, B, h)) if has_u0 else None                           # (sub, L, 3m, 4n)
-        mp.Ww = jl(_input_maps(mp, eye_n, h).view(-1, 3, n, 4 * n).sum(1)) if noise is not None else None
+        MhT, M1T = jl(mp.MhT), jl(mp.M1T)
+        mp.Wu = _input_maps(MhT, M1T, B, h) if has_u0 else None                       # (sub, L, 3m, 4n)
+        mp.Ww = _input_maps(MhT, M1T, eye_n, h).view(sub, L, 3, n, 4 * n).sum(2) if noise is not None else None
         mp.PhiTj = mp.PhiT.transpose(0, 1).contiguous()                                # (sub, L, n, n)
         mp.PTj = mp.PT.transpose(0, 1).reshape(L * sub, n, 3 * n)                       # (sub L, n, 3n)
     F0T = None if kind == "none" else blocks[0][2].F0.transpose(0, 1)
