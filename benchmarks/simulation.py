@@ -5,7 +5,8 @@
 The exploration of the consensus study: the consensus plant, x0 of the set-up (the batch: x0 plus seeded
 perturbations), a 20-sine probe per system (1-100 rad/s, its own seed each), the paper's camouflage,
 0.01 s samples, 200 samples, ``--substeps`` RK4 substeps (default 10, the study's quick run; its full run uses 40), every interval
-integral recorded. Times are wall-clock (``*_s``) and process CPU (``*_cpu_s``, robust on a loaded machine), best of ``--repeat``, after one warm-up run; ``peak_rss_mb_*`` is the
+integral recorded. Times are wall-clock (``*_s``) and process CPU (``*_cpu_s``, robust on a loaded machine), best of ``--repeat``, after one warm-up run
+(``*_cpu_split``: user and system time and minor page faults of the run with the least CPU time); ``peak_rss_mb_*`` is the
 process's peak resident memory after each size (monotone: the larger batch runs last), ``rss_before_mb`` the
 resident memory before the first run. ``ratio`` = time(batch) / time(1): the target is at most 3.
 
@@ -42,18 +43,25 @@ def exploration(batch: int, substeps: int):
     return system, x0, kw
 
 
-def time_batch(batch: int, substeps: int, repeat: int) -> float:
+def time_batch(batch: int, substeps: int, repeat: int):
+    """Best wall and CPU time of ``repeat`` runs after a warm-up, with the user / system split and the minor page
+    faults (first touches of fresh memory) of the run with the least CPU time."""
     from arrl_torch import simulate
     system, x0, kw = exploration(batch, substeps)
     simulate(system, x0, **kw)
-    best, cpu = float("inf"), float("inf")
+    best, cpu, split = float("inf"), float("inf"), None
     for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
         traj = simulate(system, x0, **kw)
-        best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+        wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+        c = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        best = min(best, wall)
+        if c < cpu:
+            cpu, split = c, dict(user_s=r1.ru_utime - r0.ru_utime, sys_s=r1.ru_stime - r0.ru_stime,
+                                 minor_faults=r1.ru_minflt - r0.ru_minflt)
     assert traj.Ixx.shape == (batch, kw["n_samples"], system.n * (system.n + 1) // 2)
     assert bool(torch.isfinite(traj.Ixpsi).all())
-    return best, cpu
+    return best, cpu, split
 
 
 def main(argv=None):
@@ -70,9 +78,10 @@ def main(argv=None):
     import os
     res = dict(benchmark="simulation", batch=args.batch, substeps=args.substeps, threads=args.threads,
                torch=torch.__version__, load_average=list(os.getloadavg()), rss_before_mb=_rss_mb())
-    res["batch1_s"], res["batch1_cpu_s"] = time_batch(1, args.substeps, args.repeat)
+    res["batch1_s"], res["batch1_cpu_s"], res["batch1_cpu_split"] = time_batch(1, args.substeps, args.repeat)
     res["peak_rss_mb_batch1"] = _rss_mb()
-    res[f"batch{args.batch}_s"], res[f"batch{args.batch}_cpu_s"] = time_batch(args.batch, args.substeps, args.repeat)
+    res[f"batch{args.batch}_s"], res[f"batch{args.batch}_cpu_s"], res[f"batch{args.batch}_cpu_split"] = time_batch(
+        args.batch, args.substeps, args.repeat)
     res[f"peak_rss_mb_batch{args.batch}"] = _rss_mb()
     res["ratio"] = res[f"batch{args.batch}_s"] / res["batch1_s"]
     res["ratio_cpu"] = res[f"batch{args.batch}_cpu_s"] / res["batch1_cpu_s"]
