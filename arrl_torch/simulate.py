@@ -983,18 +983,22 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
 # w f(t)) folded into one left factor. docs/theory.md, section 4.
 
 
-def _trig_steps(w: torch.Tensor, count: int):
+def _trig_steps(w: torch.Tensor, count: int, buf: Optional[Callable] = None):
     """``cos(w i), sin(w i)`` for ``i < count``, ``w : (...)`` -> two ``(count, ...)`` (the steps lead, so every
     product below broadcasts over leading dims), from ``2 sqrt(count)`` cosines and sines: ``i = i0 + R i1`` and one
-    angle addition (a few ulps from the direct values)."""
+    angle addition (a few ulps from the direct values). ``buf(name, *shape)`` supplies the two outputs' storage
+    (buffers kept from call to call: no allocation of the large temporaries)."""
     R = max(1, math.isqrt(max(count - 1, 0)) + 1)
     R1 = -(-count // R)
     ar = lambda k, s: (s * torch.arange(k, dtype=w.dtype, device=w.device)).view(k, *([1] * w.dim()))  # noqa: E731
     a0, a1 = ar(R, 1) * w, ar(R1, R) * w                                       # (R, ...), (R1, ...)
     c0, s0, c1, s1 = torch.cos(a0), torch.sin(a0), torch.cos(a1).unsqueeze(1), torch.sin(a1).unsqueeze(1)
-    c = (c1 * c0).sub_(s1 * s0).flatten(0, 1)[:count]                          # (R1 R, ...)
-    s = (s1 * c0).add_(c1 * s0).flatten(0, 1)[:count]
-    return c, s
+    shape = (R1, R, *w.shape)
+    c = torch.empty(shape, dtype=w.dtype, device=w.device) if buf is None else buf("trig_c", *shape)
+    s = torch.empty(shape, dtype=w.dtype, device=w.device) if buf is None else buf("trig_s", *shape)
+    torch.mul(c1, c0, out=c).addcmul_(s1, s0, value=-1.0)                      # cos(a1 + a0)
+    torch.mul(s1, c0, out=s).addcmul_(c1, s0)                                  # sin(a1 + a0)
+    return c.flatten(0, 1)[:count], s.flatten(0, 1)[:count]
 
 
 def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, work: dict):
@@ -1012,16 +1016,19 @@ def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, wo
             v = work[(name, shape)] = freq.new_empty(shape)
         return v
 
-    ct, st = _trig_steps(freq * delta, J)                                       # (J, nb, m, k)
+    ct, st = _trig_steps(freq * delta, J, buf)                                  # (J, nb, m, k)
     table = buf("table", nb, m, J, 2 * k)
     table[..., :k].copy_(ct.permute(1, 2, 0, 3))
     table[..., k:].copy_(st.permute(1, 2, 0, 3))
-    ca, sa = _trig_steps(freq * (delta * J), A)                                 # (A, nb, m, k)
+    ca, sa = _trig_steps(freq * (delta * J), A, buf)                            # (A, nb, m, k)
     th = freq * t0 + phase
     s, c = amp * torch.sin(th), amp * torch.cos(th)
     anchors = buf("anchors", nb, m, A, 2 * k)
-    anchors[..., :k].copy_((s * ca).add_(c * sa).permute(1, 2, 0, 3))          # amp sin(theta_a)
-    anchors[..., k:].copy_((c * ca).sub_(s * sa).permute(1, 2, 0, 3))          # amp cos(theta_a)
+    tmp = buf("anchor_tmp", *ca.shape)
+    torch.mul(ca, s, out=tmp).addcmul_(sa, c)                                  # amp sin(theta_a)
+    anchors[..., :k].copy_(tmp.permute(1, 2, 0, 3))
+    torch.mul(ca, c, out=tmp).addcmul_(sa, s, value=-1.0)                      # amp cos(theta_a)
+    anchors[..., k:].copy_(tmp.permute(1, 2, 0, 3))
     vals = torch.bmm(anchors.view(nb * m, A, 2 * k), table.view(nb * m, J, 2 * k).transpose(1, 2),
                      out=buf("sines", nb * m, A, J))
     return vals.view(nb, m, A * J)
