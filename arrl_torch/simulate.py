@@ -777,8 +777,9 @@ def _simulate_linear_traj(system, x0, K, probe, camouflage, process_noise, t_gri
 # docs/theory.md, section 4, and benchmarks/simulation.py.
 
 _TILE_SYSTEM_SAMPLES = 1280          # (system, sample) pairs per tile
-_TILE_SYSTEMS = 128                  # systems per tile, at most
-_SINE_TABLE = 32                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+_TILE_SYSTEMS = 64                   # systems per tile, at most
+_SINE_TABLE = 64                     # stage-grid points per angle-addition anchor of a sum-of-sines probe
+_SINE_GROUP = 8                      # systems whose probe is formed at once (tiles without autograd)
 
 
 def _shared_maps(system, K, camouflage) -> bool:
@@ -915,6 +916,11 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
         u0_all is not None and u0_all.requires_grad)
     W4 = torch.tensor(RK4_WEIGHTS, dtype=dtype, device=device) * (h / 6)
     a_idx, b_idx = sym_pairs(n, device)
+    # the in-place tiles pay for their input maps (a 3m x 4n matrix per step, built once per run) from a quarter
+    # of a tile of systems on; a single exploration keeps the tiles below (measured: docs/theory.md, section 4)
+    if not grad and not record_stages and blocks[0][2].kind != "general" and 4 * Bt >= _TILE_SYSTEMS:
+        return _run_tiles_fast(B, K, x, noise, None if sines is None else (sines.amp, sines.freq, sines.phase),
+                               u0_all, blocks, t0, dt, S, sub, h, Bt, Bc, integrals, W4, a_idx, b_idx)
     out = _TileOutputs(grad, Bt)
     work: dict = {}                                        # tile buffers reused from tile to tile (no autograd)
     for b0 in range(0, Bt, Bc):
@@ -962,6 +968,248 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             out.put("U0", b0, S, sines.values(t0 + S * dt, 1).transpose(1, 2), S + 1)
         elif u0_all is not None:
             out.put("U0", b0, S, u0_all[b0:b1, :, -1:].transpose(1, 2), S + 1)
+    return {k: out.join(k) for k in ("X", "U0", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi", "rx", "ru", "rpsi")}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The tiles without autograd: every stage value written once into buffers kept for the whole run
+# --------------------------------------------------------------------------------------------------------------
+# The same RK4 as the tiles above (same stages, weights and maps; equal to rounding), organised so that a tile of
+# (systems x samples) costs a dozen large operations and allocates nothing: the probe of a chunk of systems is
+# formed on the whole stage grid at once (one product per system and channel, anchors x table), the stage offsets
+# of every step are one product with the step's input map (the probe values at the step's three grid times -> the
+# offsets q_2, q_3, q_4 of stages 2-4 and the step's offset c, B folded in), the stage arguments are written in place
+# into a system-major stage buffer, and each pair's integrals are two batched products with RK4's weights (and
+# w f(t)) folded into one left factor. docs/theory.md, section 4.
+
+
+def _trig_steps(w: torch.Tensor, count: int, buf: Optional[Callable] = None):
+    """``cos(w i), sin(w i)`` for ``i < count``, ``w : (...)`` -> two ``(count, ...)`` (the steps lead, so every
+    product below broadcasts over leading dims), from ``2 sqrt(count)`` cosines and sines: ``i = i0 + R i1`` and one
+    angle addition (a few ulps from the direct values). ``buf(name, *shape)`` supplies the two outputs' storage
+    (buffers kept from call to call: no allocation of the large temporaries)."""
+    R = max(1, math.isqrt(max(count - 1, 0)) + 1)
+    R1 = -(-count // R)
+    ar = lambda k, s: (s * torch.arange(k, dtype=w.dtype, device=w.device)).view(k, *([1] * w.dim()))  # noqa: E731
+    a0, a1 = ar(R, 1) * w, ar(R1, R) * w                                       # (R, ...), (R1, ...)
+    c0, s0, c1, s1 = torch.cos(a0), torch.sin(a0), torch.cos(a1).unsqueeze(1), torch.sin(a1).unsqueeze(1)
+    shape = (R1, R, *w.shape)
+    c = torch.empty(shape, dtype=w.dtype, device=w.device) if buf is None else buf("trig_c", *shape)
+    s = torch.empty(shape, dtype=w.dtype, device=w.device) if buf is None else buf("trig_s", *shape)
+    torch.mul(c1, c0, out=c).addcmul_(s1, s0, value=-1.0)                      # cos(a1 + a0)
+    torch.mul(s1, c0, out=s).addcmul_(c1, s0)                                  # sin(a1 + a0)
+    return c.flatten(0, 1)[:count], s.flatten(0, 1)[:count]
+
+
+def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, work: dict):
+    """A sum of sines ``(nb, m, k)`` on the whole grid ``t0 + delta g``, ``g < G``: ``(nb, m, A J)`` (the first ``G``
+    columns are the grid), by angle addition from anchors ``g = a J`` (``A = ceil(G / J)``) and a table of
+    ``r delta``, ``r < J``: ``sin(theta_a + w r delta) = sin(theta_a) cos(w r delta) + cos(theta_a) sin(w r delta)``,
+    one ``(A x 2k)(2k x J)`` product per system and channel. The table, the anchors and the values are written into
+    buffers kept in ``work``."""
+    nb, m, k = freq.shape
+    A = -(-G // J)
+
+    def buf(name, *shape):
+        v = work.get((name, shape))
+        if v is None:
+            v = work[(name, shape)] = freq.new_empty(shape)
+        return v
+
+    ct, st = _trig_steps(freq * delta, J, buf)                                  # (J, nb, m, k)
+    table = buf("table", nb, m, J, 2 * k)
+    table[..., :k].copy_(ct.permute(1, 2, 0, 3))
+    table[..., k:].copy_(st.permute(1, 2, 0, 3))
+    ca, sa = _trig_steps(freq * (delta * J), A, buf)                            # (A, nb, m, k)
+    th = freq * t0 + phase
+    s, c = amp * torch.sin(th), amp * torch.cos(th)
+    anchors = buf("anchors", nb, m, A, 2 * k)
+    tmp = buf("anchor_tmp", *ca.shape)
+    torch.mul(ca, s, out=tmp).addcmul_(sa, c)                                  # amp sin(theta_a)
+    anchors[..., :k].copy_(tmp.permute(1, 2, 0, 3))
+    torch.mul(ca, c, out=tmp).addcmul_(sa, s, value=-1.0)                      # amp cos(theta_a)
+    anchors[..., k:].copy_(tmp.permute(1, 2, 0, 3))
+    vals = torch.bmm(anchors.view(nb * m, A, 2 * k), table.view(nb * m, J, 2 * k).transpose(1, 2),
+                     out=buf("sines", nb * m, A, J))
+    return vals.view(nb, m, A * J)
+
+
+def _input_maps(MhT: torch.Tensor, M1T: torch.Tensor, E: torch.Tensor, h: float) -> torch.Tensor:
+    """``(..., 3 q, 4 n)``: the map from the inputs ``[v(t_k), v(t_k + h/2), v(t_k + h)]`` of a step (row vectors;
+    ``E v`` enters ``dx/dt``, ``E : (n, q)``) to the stage offsets and the step offset ``[q_2, q_3, q_4, c]`` of RK4
+    for ``x' = M x + E v``, ``MhT, M1T : (..., n, n)`` the transposed ``M`` at ``t_k + h/2`` and ``t_k + h``. RK4's
+    recursion ``q_2 = h/2 b_0``, ``k_2 = M_h q_2 + b_h``, ``q_3 = h/2 k_2``, ``k_3 = M_h q_3 + b_h``, ``q_4 = h k_3``,
+    ``k_4 = M_1 q_4 + b_1``, ``c = h/6 (b_0 + 2 k_2 + 2 k_3 + k_4)`` applied to each input alone (its zero blocks
+    are not formed)."""
+    ET = E.transpose(0, 1)                                                      # (q, n)
+    q, n = ET.shape
+    # v(t_k) alone
+    q2 = (h / 2) * ET
+    k2 = torch.matmul(q2, MhT)
+    q3 = (h / 2) * k2
+    k3 = torch.matmul(q3, MhT)
+    q4 = h * k3
+    c0 = (h / 6) * (ET + 2 * k2 + 2 * k3 + torch.matmul(q4, M1T))
+    # v(t_k + h/2) alone: k_2 = E v
+    q3h = (h / 2) * ET
+    k3h = torch.matmul(q3h, MhT) + ET
+    q4h = h * k3h
+    ch = (h / 6) * (2 * ET + 2 * k3h + torch.matmul(q4h, M1T))
+    W = MhT.new_zeros(*MhT.shape[:-2], 3 * q, 4 * n)
+    W[..., :q, :n] = q2
+    W[..., :q, n:2 * n] = q3
+    W[..., q:2 * q, n:2 * n] = q3h
+    W[..., :q, 2 * n:3 * n] = q4
+    W[..., q:2 * q, 2 * n:3 * n] = q4h
+    W[..., :q, 3 * n:] = c0
+    W[..., q:2 * q, 3 * n:] = ch
+    W[..., 2 * q:, 3 * n:] = (h / 6) * ET                                     # v(t_k + h) alone: k_4 = E v
+    return W
+
+
+def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt: float, S: int, sub: int, h: float,
+                    Bt: int, Bc: int, integrals: bool, W4, a_idx, b_idx) -> dict:
+    """The tile loop of :func:`_simulate_tiled` without autograd and without a stage record, for no, constant or
+    scalar camouflage (``blocks``' kinds). Same outputs."""
+    n, m = B.shape
+    dtype, device = B.dtype, B.device
+    G_all = 2 * S * sub + 1
+    kind = blocks[0][2].kind
+    C = 2 * (n + 1) if kind == "scalar" else n + 1                # left factor: [w y, w] (and [w f y, w f])
+    has_u0 = probe_params is not None or u0_all is not None
+    eye_n = torch.eye(n, dtype=dtype, device=device)
+    for _, L, mp in blocks:                      # the maps of every block in substep-major order (j, l), built once
+        jl = lambda v: v.reshape(L, sub, *v.shape[1:]).transpose(0, 1).contiguous()   # noqa: E731
+        MhT, M1T = jl(mp.MhT), jl(mp.M1T)
+        mp.Wu = _input_maps(MhT, M1T, B, h) if has_u0 else None                       # (sub, L, 3m, 4n)
+        mp.Ww = _input_maps(MhT, M1T, eye_n, h).view(sub, L, 3, n, 4 * n).sum(2) if noise is not None else None
+        mp.PhiTj = mp.PhiT.transpose(0, 1).contiguous()                                # (sub, L, n, n)
+        mp.PTj = mp.PT.transpose(0, 1).reshape(L * sub, n, 3 * n)                       # (sub L, n, 3n)
+    F0T = None if kind == "none" else blocks[0][2].F0.transpose(0, 1)
+    F0_eye = F0T is not None and F0T.shape[0] == F0T.shape[1] and bool(torch.equal(F0T, eye_n))
+    KT = None if K is None else K.transpose(0, 1)
+    out = _TileOutputs(False, Bt)
+    work: dict = {}
+
+    def buf(name, *shape):
+        v = work.get((name, shape))
+        if v is None:
+            v = work[(name, shape)] = torch.empty(shape, dtype=dtype, device=device)
+        return v
+
+    J = _SINE_TABLE
+    for b0 in range(0, Bt, Bc):
+        b1 = min(Bt, b0 + Bc)
+        nb = b1 - b0
+        U0 = None                                                   # (nb, G_all, m): the probe on the stage grid
+        if probe_params is not None:                               # in groups: small temporaries (no page faults)
+            U0 = buf("U0", nb, G_all, m)
+            for g0 in range(0, nb, _SINE_GROUP):
+                g1 = min(nb, g0 + _SINE_GROUP)
+                amp, freq, phase = (v[b0 + g0:b0 + g1] for v in probe_params)
+                vals = _sines_on_grid(amp, freq, phase, t0, h / 2, G_all, J, work)
+                U0[g0:g1].copy_(vals[..., :G_all].transpose(1, 2))
+        elif u0_all is not None:
+            U0 = buf("U0", nb, G_all, m)
+            U0.copy_(u0_all[b0:b1].transpose(1, 2))
+        if U0 is not None:
+            out.put("U0", b0, 0, U0[:, ::2 * sub], S + 1)
+        xb = x[b0:b1]
+        for s0, L, maps in blocks:
+            N, P = L * sub, nb * L
+            g0 = 2 * s0 * sub
+            # the tile runs substep-major (j, l): every product writes a contiguous buffer (a strided out= would
+            # fall back to one small product per batch element)
+            qc = None
+            if U0 is not None:                                                     # [q2 q3 q4 c] of every step
+                qc = buf("qc", sub, L, nb, 4 * n)
+                for j in range(sub):
+                    win = U0.as_strided((L, nb, 3 * m), (2 * sub * m, G_all * m, 1),
+                                        U0.storage_offset() + (g0 + 2 * j) * m)
+                    torch.bmm(win, maps.Wu[j], out=qc[j])
+            if noise is not None:
+                wn = noise[b0:b1, s0 * sub:s0 * sub + N].view(nb, L, sub, n).permute(2, 1, 0, 3)  # (sub, L, nb, n)
+                if qc is None:
+                    qc = buf("qc", sub, L, nb, 4 * n)
+                    for j in range(sub):
+                        torch.bmm(wn[j], maps.Ww[j], out=qc[j])
+                else:
+                    for j in range(sub):
+                        qc[j].baddbmm_(wn[j], maps.Ww[j])
+            c = None if qc is None else qc[..., 3 * n:]                            # (sub, L, nb, n)
+            # sample to sample: x_{l+1} = x_l Pc_l' + rc_l (rc: the substeps' offsets composed)
+            rc = None
+            if c is not None:
+                rc = c[0]
+                for j in range(1, sub):
+                    rc = torch.baddbmm(c[j], rc, maps.PhiTj[j])
+            xs = buf("xs", sub, L, nb, n)                                          # step starts, (j, l, b)
+            xs[0, 0].copy_(xb)
+            xnext = buf("xnext", nb, n)
+            for l in range(L):
+                xn = xs[0, l + 1] if l + 1 < L else xnext
+                if rc is None:
+                    torch.mm(xs[0, l], maps.PcT[l], out=xn)
+                else:
+                    torch.addmm(rc[l], xs[0, l], maps.PcT[l], out=xn)
+            xb = xnext.clone()
+            out.put("X", b0, s0, xs[0].transpose(0, 1), S + 1)
+            # the substeps: x_{j+1} = x_j Phi_j' + c_j
+            for j in range(1, sub):
+                if c is None:
+                    torch.bmm(xs[j - 1], maps.PhiTj[j - 1], out=xs[j])
+                else:
+                    torch.baddbmm(c[j - 1], xs[j - 1], maps.PhiTj[j - 1], out=xs[j])
+            if not integrals:
+                continue
+            # stages 2-4: y = x P' + q, then the stage buffer, system-major: stage i of step j of sample l of system b
+            x2 = xs.view(N, nb, n)
+            y234 = buf("y234", N, nb, 3 * n)
+            if qc is None:
+                torch.bmm(x2, maps.PTj, out=y234)
+            else:
+                torch.baddbmm(qc.view(N, nb, 4 * n)[..., :3 * n], x2, maps.PTj, out=y234)
+            Y = buf("Y", nb, L, sub, 4, n)
+            Yp = Y.permute(2, 1, 0, 3, 4)                                          # (sub, L, nb, 4, n)
+            Yp[..., 0, :].copy_(xs)
+            Yp[..., 1:, :].copy_(y234.view(sub, L, nb, 3, n))
+            # left factor [w y, w (, w f y, w f)] per stage
+            Lf = work.get(("Lf", nb, L))
+            if Lf is None:
+                Lf = work[("Lf", nb, L)] = torch.empty(nb, L, sub, 4, C, dtype=dtype, device=device)
+                Lf[..., n].copy_(W4)
+            torch.mul(Y, W4[:, None], out=Lf[..., :n])
+            if kind == "scalar":
+                torch.mul(Lf[..., :n + 1], maps.f_stage[..., None], out=Lf[..., n + 1:])
+            Lt = Lf.view(P, 4 * sub, C).transpose(1, 2)
+            Gm = torch.bmm(Lt, Y.view(P, 4 * sub, n), out=buf("G", P, C, n)).view(nb, L, C, n)
+            YY, Ix = Gm[..., :n, :], Gm[..., n, :]
+            out.put("Ixx", b0, s0, YY[..., a_idx, b_idx], S)
+            out.put("Ix", b0, s0, Ix, S)
+            if kind == "scalar":
+                Yf, Ifx = Gm[..., n + 1:2 * n + 1, :], Gm[..., 2 * n + 1, :]
+            elif kind == "const":
+                Yf, Ifx = YY, Ix
+            if kind != "none":
+                out.put("Ixpsi", b0, s0, Yf if F0_eye else _mm(Yf, F0T), S)
+                out.put("Ipsi", b0, s0, Ifx if F0_eye else _mm(Ifx, F0T), S)
+            if U0 is not None:                                                     # the probe at the stages
+                Ub = buf("Ub", nb, L, sub, 4, m)
+                base = U0.storage_offset() + g0 * m
+                st = (G_all * m, 2 * sub * m, 2 * m, m, 1)
+                Ub[..., :2, :].copy_(U0.as_strided((nb, L, sub, 2, m), st, base))    # grid 2j, 2j + 1
+                Ub[..., 2:, :].copy_(U0.as_strided((nb, L, sub, 2, m), st, base + m))  # grid 2j + 1, 2j + 2
+                GU = torch.bmm(Lt[:, :n + 1], Ub.view(P, 4 * sub, m), out=buf("GU", P, n + 1, m)).view(nb, L, n + 1, m)
+                Ixu, Iu = GU[..., :n, :], GU[..., n, :]
+                if KT is not None:
+                    Ixu, Iu = Ixu - _mm(YY, KT), Iu - _mm(Ix, KT)
+            elif KT is not None:
+                Ixu, Iu = -_mm(YY, KT), -_mm(Ix, KT)
+            else:
+                Ixu, Iu = YY.new_zeros(nb, L, n, m), YY.new_zeros(nb, L, m)
+            out.put("Ixu", b0, s0, Ixu, S)
+            out.put("Iu", b0, s0, Iu, S)
+        out.put("X", b0, S, xb.unsqueeze(1), S + 1)
     return {k: out.join(k) for k in ("X", "U0", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi", "rx", "ru", "rpsi")}
 
 
