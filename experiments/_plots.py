@@ -18,7 +18,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from _common import atomic_path, pyplot
 
-__all__ = ["style", "tight_layout", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
+__all__ = ["style", "tight_layout", "share_mathtext_cache", "Figures", "DESIGN_COLORS", "DESIGN_LABELS", "DIMENSIONLESS", "MAX_POINTS", "PNG_OPTIONS", "thin_stride", "thinned", "thinned_markers",
            "mark_events", "integer_axis", "positive", "convergence", "detector_panels"]
 
 DESIGN_COLORS = {"nominal": "C0", "arrl": "C3"}
@@ -42,12 +42,47 @@ def style():
     return plt
 
 
+def share_mathtext_cache() -> bool:
+    """One cache of parsed mathtext (the ``10^k`` tick labels of log axes, ``$...$`` labels) for all figures.
+
+    matplotlib caches a parsed expression per renderer (``MathTextParser._parse_cached`` is an
+    ``lru_cache`` method, keyed on the parser, and every figure's Agg renderer has its own parser), so each
+    figure parses its tick labels again with pyparsing: about a quarter of the CPU of writing the studies'
+    figures. The parse depends only on the parser's output type and the cache's key (expression, dpi, font
+    properties, antialiasing, hinting flags), so a cache shared by the parsers returns what each would have
+    computed: the same pixels (the same PNG bytes). Installed once per process; returns whether it is (False
+    when this matplotlib has no such method: nothing is changed then)."""
+    import functools
+    from matplotlib import mathtext
+    cls = mathtext.MathTextParser
+    if getattr(cls, "_arrl_shared_cache", False):
+        return True
+    parse = getattr(getattr(cls, "_parse_cached", None), "__wrapped__", None)
+    if parse is None:
+        return False
+    parsers = {}
+
+    @functools.lru_cache(1024)
+    def shared(output_type, s, dpi, prop, antialiased, load_glyph_flags):
+        return parse(parsers[output_type], s, dpi, prop, antialiased, load_glyph_flags)
+
+    def _parse_cached(self, s, dpi, prop, antialiased, load_glyph_flags):
+        parsers.setdefault(self._output_type, self)
+        return shared(self._output_type, s, dpi, prop, antialiased, load_glyph_flags)
+
+    cls._parse_cached = _parse_cached
+    cls._arrl_shared_cache = True
+    return True
+
+
 def tight_layout(fig) -> None:
     """``fig.tight_layout()``, leaving the figure without a layout engine.
 
     ``Figure.tight_layout`` leaves a placeholder engine behind, and ``savefig`` then lays the figure out once
     more before drawing it (a full draw pass that only a real engine needs): a quarter of the time of saving a
-    figure. Removing the placeholder writes the same pixels (the same PNG bytes)."""
+    figure. Removing the placeholder writes the same pixels (the same PNG bytes). Every study calls this
+    before saving a figure, so it also installs :func:`share_mathtext_cache`."""
+    share_mathtext_cache()
     fig.tight_layout()
     rc = pyplot().rcParams
     if not (rc["figure.autolayout"] or rc["figure.constrained_layout.use"]):

@@ -20,13 +20,13 @@ import math
 import pathlib
 import sys
 
-import control
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, check, detector_monte_carlo, make_parser, prepare_out, provenance, rel_fro, run,  # noqa: E402
                      set_threads, write_json)
 from _consensus_report import figures, write_report  # noqa: E402
+from _lqr_ref import lqr_gain  # noqa: E402
 from _report import yes_no  # noqa: E402
 
 from arrl_torch import (ArrlError, SumOfSines, consensus_network, learn, lqr, paper_camouflage,  # noqa: E402
@@ -144,7 +144,7 @@ def run_study(variant, cfg, progress):
     T_attack, T_end, dt = setup["T_attack"], setup["T_end"], setup["dt"]
     seed = cfg["seed"]
     K_model = lqr(A, B, Q, R).K
-    K_control = torch.as_tensor(control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0])
+    K_control = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]))   # --quick: control.lqr's SciPy route
     probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), amplitude=1.0, seed=seed)
     attack = AttackSignal(cfg["attack"], 6, amplitude=cfg["amplitude"], start=T_attack, seed=seed + 1)
     explore = ExploreOptions(probe=probe, dt=dt, n_samples=setup["n_samples"], substeps=cfg["substeps"])

@@ -31,13 +31,13 @@ import pathlib
 import sys
 import time
 
-import control
 import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, check, make_parser, prepare_out, provenance, pyplot, run, set_threads,  # noqa: E402
                      write_json, write_text)
+from _lqr_ref import lqr_gain  # noqa: E402
 from _plots import PNG_OPTIONS, tight_layout  # noqa: E402
 
 from arrl_torch import (ArrlError, ScalarCamouflage, SumOfSines, consensus_network, interval_data, learn,  # noqa: E402
@@ -134,7 +134,7 @@ def setup(system_name: str, config: str) -> dict:
     S = (_consensus if system_name == "consensus" else _kundur)(cfg)
     A, B, Q, R, dt = S["A"], S["B"], S["Q"], S["R"], S["dt"]
     n, m = B.shape
-    S["K_star"] = torch.as_tensor(control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0], dtype=A.dtype)
+    S["K_star"] = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]), dtype=A.dtype)
     kw = dict(dt=dt, n_samples=S["n_samples"], substeps=cfg["substeps"], probe=S["probe"], K=S["K_explore"])
     t_start = S["n_samples"] * dt
     designs = {}
@@ -277,7 +277,7 @@ def ce_vs_adp(cfg, progress) -> list:
     same noisy consensus data, ``ce_draws`` draws per noise level."""
     system, st = consensus_network("table")
     A, B, Q, R, K0 = system.A, system.B, st["Q"], st["R"], st["K0"]
-    K_ref = torch.as_tensor(control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0])
+    K_ref = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]))
     probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), amplitude=1.0, seed=cfg["seed"])
     rows = []
     for design, cam in (("nominal", None), ("arrl", paper_camouflage(6))):

@@ -27,12 +27,12 @@ from __future__ import annotations
 import pathlib
 import sys
 
-import control
 import numpy as np
 import scipy.linalg as sla
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import check, make_parser, prepare_out, provenance, run, set_threads, write_json  # noqa: E402
+import _lqr_ref  # noqa: E402
 from _k_table_report import render_report  # noqa: E402
 from _report import write_report  # noqa: E402
 
@@ -76,10 +76,14 @@ N_MC_ROUNDING = 2000  # Monte Carlo draws for the rounding noise floor of CARE r
 N_MC_ROUNDING_QUICK = 200  # ... with --quick
 
 
+# --quick: python-control's SciPy route (experiments/_lqr_ref.py: the same gains bit for bit, without importing
+# python-control); the full run calls python-control. Set by main().
+SCIPY_ROUTE = [False]
+
+
 def lqr_gain(A, B, Q, R):
     """LQR gain via python-control (the independent reference)."""
-    K, _, _ = control.lqr(A, B, Q, R)
-    return np.asarray(K)
+    return _lqr_ref.lqr_gain(A, B, Q, R, scipy=SCIPY_ROUTE[0])
 
 
 def care_p(A, B, Q, R):
@@ -161,6 +165,7 @@ def main(argv=None):
     ap = make_parser(__doc__.splitlines()[0], default_out="results/k_table_investigation")
     args = ap.parse_args(argv)
     set_threads(args.threads)
+    SCIPY_ROUTE[0] = bool(args.quick)
     rng = np.random.default_rng(args.seed)
     out = prepare_out(args.out)
 
@@ -213,12 +218,12 @@ def main(argv=None):
         # zero-order-hold input matrix via the augmented exponential
         M = np.zeros((2 * N, 2 * N)); M[:N, :N] = A * dt; M[:N, N:] = I6 * dt
         EM = sla.expm(M); Ad, Bd = EM[:N, :N], EM[:N, N:]
-        Kd, _, _ = control.dlqr(Ad, Bd, Q_PAPER, R_PAPER)
+        Kd = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER, R_PAPER, scipy=SCIPY_ROUTE[0])
         Pd = sla.solve_discrete_are(Ad, Bd, Q_PAPER, R_PAPER)
         res["forward"].append({"hypothesis": f"discrete LQR of ZOH(A, I, dt={dt}), Q=10I, R=I",
                                "maxdev_K": maxdev(np.asarray(Kd)), "maxdev_P": maxdev(Pd),
                                "note": "per-sample weights, no dt scaling"})
-        Kd2, _, _ = control.dlqr(Ad, Bd, Q_PAPER * dt, R_PAPER * dt)
+        Kd2 = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER * dt, R_PAPER * dt, scipy=SCIPY_ROUTE[0])
         res["forward"].append({"hypothesis": f"discrete LQR of ZOH(A, I, dt={dt}), Q=10I dt, R=I dt",
                                "maxdev_K": maxdev(np.asarray(Kd2)), "maxdev_P": None,
                                "note": "same gain as the row above: K is invariant under joint (Q,R) scaling"})

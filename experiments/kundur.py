@@ -28,7 +28,6 @@ import math
 import pathlib
 import sys
 
-import control
 import numpy as np
 import torch
 
@@ -38,6 +37,7 @@ from _common import (Progress, check, design_detectors, make_parser, prepare_out
 from _intervals import add_rows, pick, trapezoid_data  # noqa: E402
 from _kundur_figures import figures  # noqa: E402
 from _kundur_report import write_report  # noqa: E402
+from _lqr_ref import lqr_gain, reference_name  # noqa: E402
 from _report import error_text, yes_no  # noqa: E402
 
 from arrl_torch import (ArrlError, IntervalData, LinearSystem, ScalarCamouflage, SumOfSines, interval_data,  # noqa: E402
@@ -96,7 +96,9 @@ def config_for(args) -> dict:
                 noise_level=args.noise_level, false_alarm=args.false_alarm,
                 n_calibration_runs=20 if quick else 400, n_test_runs=20 if quick else 400,
                 T_performance=6.0 if quick else 20.0,
-                nonlinear_attack=not quick, integration_sweep=[] if quick else [1, 2, 3, 5, 10, 20, 40])
+                nonlinear_attack=not quick, integration_sweep=[] if quick else [1, 2, 3, 5, 10, 20, 40],
+                # --quick: control.lqr's SciPy route without importing python-control (the same K, bit for bit)
+                lqr_reference=reference_name(quick))
 
 
 # ----------------------------------------------------------------------------------------------- helpers
@@ -141,7 +143,7 @@ def build(cfg):
     Q = grid.Q_paper(**cfg["Q_weights"])
     R = cfg["R_scale"] * torch.eye(4, dtype=A.dtype)
     K0 = grid.stabilizing_gain(k_stab=cfg["K_stab"])
-    K_ctrl = torch.as_tensor(control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0], dtype=A.dtype)
+    K_ctrl = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]), dtype=A.dtype)
     K_torch = lqr(A, B, Q, R).K
     probe_unit = SumOfSines.random(4, n_sines=cfg["probe"]["n_sines"], band=tuple(cfg["probe"]["band_rad_s"]),
                                    amplitude=1.0, seed=cfg["seed"])

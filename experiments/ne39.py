@@ -33,7 +33,6 @@ import pathlib
 import sys
 import time
 
-import control
 import numpy as np
 import torch
 
@@ -43,6 +42,7 @@ from _common import (Progress, atomic_path, check, design_detectors, finish, mak
 from _intervals import add_rows, pick  # noqa: E402
 from kundur import fit_power_law, scaled_probe  # noqa: E402
 import _ne39_plots as plots  # noqa: E402
+from _lqr_ref import lqr_gain, reference_name  # noqa: E402
 
 from arrl_torch import (ArrlError, AttackSignal, LinearSystem, ScalarCamouflage, SumOfSines, identify_ls,  # noqa: E402
                         interval_data, learn, lqr, paper_gamma, simulate,
@@ -89,6 +89,7 @@ def config_for(args) -> dict:
                 attack=dict(kind="sines", amplitude=args.attack_amplitude, n_sines=5, band_rad_s=[0.5, 5.0],
                             seed=args.seed + 1),
                 noise_level=args.noise_level, false_alarm=args.false_alarm, n_calibration_runs=20 if q else 200,
+                lqr_reference=reference_name(q),   # --quick: control.lqr's SciPy route (the same K, bit for bit)
                 n_test_runs=20 if q else 200,
                 design=None if q else dict(T=40.0, steps=3, substeps=1, substeps_eval=5, harmonics=3, identifier_steps=10,
                                            attack_steps=500, assess=["none", "paper f(t) 0.3 K0", "best constant",
@@ -162,7 +163,7 @@ def build(cfg):
     Q = grid.Q_diagonal(**cfg["Q_weights"])
     R = cfg["R_scale"] * torch.eye(grid.m, dtype=A.dtype)
     K0 = grid.stabilizing_gain(k_stab=cfg["K_stab"])
-    K_ctrl = torch.as_tensor(control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0], dtype=A.dtype)
+    K_ctrl = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]), dtype=A.dtype)
     pr = cfg["probe"]
     probe_unit = SumOfSines.random(grid.m, n_sines=pr["n_sines"], band=tuple(pr["band_rad_s"]), amplitude=1.0,
                                    seed=cfg["seed"])
@@ -518,7 +519,7 @@ def nonlinear_camouflage(s, cfg, progress, nc=None):
                                          tag="(d) design")
     c_design = time.process_time() - c0 - c_problem
     A, B, Q, R = (M.numpy() for M in (P.A, P.B, P.Q, P.R))
-    K_ref = torch.as_tensor(control.lqr(A, B, Q, R)[0], dtype=P.A.dtype)
+    K_ref = torch.as_tensor(lqr_gain(A, B, Q, R, scipy=cfg["quick"]), dtype=P.A.dtype)
     plant = ScaledPlant(s["grid"].reduced_plant(), s["scale"])
     progress(f"(d) nonlinear grid: {len(cams)} designs, antithetic pair of {P.T_explore if nc['assess']['n_samples'] is None else nc['assess']['n_samples'] * P.dt:g} s "
              f"explorations at {nc['assess']['substeps']} RK4 substeps")
@@ -532,7 +533,7 @@ def nonlinear_camouflage(s, cfg, progress, nc=None):
     out["design_problem"] = {k: v for k, v in info.items() if not k.startswith("_")}
     out["design_histories"] = hist
     out["config"] = nc
-    out["reference"] = "control.lqr on the normalised linearisation"
+    out["reference"] = f"{reference_name(cfg['quick'])} on the normalised linearisation"
     steps = max(nc["design"]["steps"], 1)
     per_step = ", ".join(f"{k} {v / steps:.1f} s" for k, v in cpu.items()) if nc["design"]["steps"] else "not measured"
     out["left_out"] = ([] if nc["fourier"] else ["the optimised Fourier design (this configuration's budget)"]) + \

@@ -14,7 +14,8 @@ noise of standard deviation sigma_rel * rms(x_c) per channel; the interval integ
 plus the noise effect of trapezoidal quadrature of the measured samples (arrl_torch.noise, model
 "exact_plus_noise"). Intervals of T = interval_s seconds, the first exploration_s seconds of the record.
 All draws of a point share the noise-free trajectory and are one batch. Relative error
-||K - K_lqr||_F / ||K_lqr||_F against control.lqr; a gain stabilises when max Re eig(A - B K) < 0.
+||K - K_lqr||_F / ||K_lqr||_F against control.lqr (computed by its SciPy route, experiments/_lqr_ref.py, the same
+K bit for bit without importing python-control); a gain stabilises when max Re eig(A - B K) < 0.
 
 The measurement-noise grid runs through arrl_torch.sweep: one cell per (algorithm, sigma_rel, exploration,
 interval, estimator, draw), the draws of a point stacked in one task (one batched learn call). Draw d's noise
@@ -43,9 +44,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, add_sweep_arguments, check, importable, make_parser, prepare_out, provenance, run,  # noqa: E402
                      set_threads, write_json)
 from _noise_report import plots, write_report  # noqa: E402
+from _lqr_ref import lqr_gain  # noqa: E402
 from _report import error_text  # noqa: E402
-
-import control  # noqa: E402
 
 from arrl_torch import (LinearSystem, RankConditionError, StabilityError, SumOfSines, consensus_network,  # noqa: E402
                         interval_data, learn, learn_certainty_equivalent, paper_camouflage, simulate)
@@ -92,7 +92,7 @@ def from_zero_gain(seed: int, quick: bool, log) -> dict:
     out = {}
     system, st = consensus_network("printed")
     A, B = system.A, system.B
-    K_ref = control.lqr(A.numpy(), B.numpy(), st["Q"].numpy(), st["R"].numpy())[0]
+    K_ref = lqr_gain(A, B, st["Q"], st["R"], scipy=True)
     probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), seed=seed)
     traj = simulate(system, st["x0"], dt=0.01, n_samples=200, substeps=10 if quick else 20, probe=probe,
                     camouflage=paper_camouflage(6))
@@ -120,7 +120,7 @@ def from_zero_gain(seed: int, quick: bool, log) -> dict:
     red = grid.reduced()
     A, B = red.A, red.B
     Q, R = grid.Q_paper(), torch.eye(4, dtype=torch.float64)
-    K_ref = control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0]
+    K_ref = lqr_gain(A, B, Q, R, scipy=True)
     probe = SumOfSines.random(4, n_sines=20, band=(1.0, 100.0), seed=seed, amplitude=0.01)
     x0 = 0.01 * torch.randn(15, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
     substeps = 20 if quick else 40
@@ -170,7 +170,7 @@ def process_noise_rows(system, st, probe, K_ref, draws, seed, log):
 def _setting(probe_seed: int):
     """The consensus plant, its weights, the LQR reference and the paper's probe (one per worker)."""
     system, st = consensus_network("printed")
-    K_ref = control.lqr(system.A.numpy(), system.B.numpy(), st["Q"].numpy(), st["R"].numpy())[0]
+    K_ref = lqr_gain(system.A, system.B, st["Q"], st["R"], scipy=True)
     probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), seed=probe_seed)
     return system, st, K_ref, probe
 
@@ -353,7 +353,7 @@ def main(argv=None):
         parser.error("--draws: the study needs at least 50 draws a point")
     system, st = consensus_network("printed")
     A, B, Q, R = system.A, system.B, st["Q"], st["R"]
-    K_ref = control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0]
+    K_ref = lqr_gain(A, B, Q, R, scipy=True)
     probe = SumOfSines.random(6, n_sines=20, band=(1.0, 100.0), seed=args.seed)
     rows, skipped, timings, sweep_stats = measurement_rows(grid, draws, args.seed, args, out, log)
     process_rows = [] if args.quick else process_noise_rows(system, st, probe, K_ref, draws, args.seed, log)

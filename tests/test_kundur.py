@@ -283,3 +283,22 @@ def test_reduced_plant_is_the_grid_in_relative_coordinates(grids):
         x = x + 1e-3 * g.f(0.0, x, v)
         z = z + 1e-3 * plant.f(0.0, z, v)
     torch.testing.assert_close(g.to_reduced(x), z, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("case,saliency", [("d2asbeg", "exact"), ("d2asbeg", "xq_eq_xd"), ("ex12_6", "exact"),
+                                           ("ne39", "exact")])
+def test_linearize_equals_jacrev_bit_for_bit(case, saliency):
+    """linearize() computes what torch.func.jacrev computes (without its torch._dynamo import), bit for bit:
+    the Kundur study's designs depend on A at rounding level."""
+    from arrl_torch.systems.grid import FluxDecayGrid
+    g = FluxDecayGrid(case, saliency=saliency)
+    A, B = g.linearize()
+    v0 = torch.zeros(g.m, dtype=torch.float64)
+    A_ref, B_ref = torch.func.jacrev(lambda xx, vv: g.f(0.0, xx, vv), argnums=(0, 1))(g.x_eq, v0)
+    assert torch.equal(A, A_ref) and torch.equal(B, B_ref)
+    plant = g.reduced_plant()
+    Az, Bz = plant.linearize()
+    z0 = torch.zeros(plant.n, dtype=torch.float64)
+    Az_ref, Bz_ref = torch.func.jacrev(lambda zz, vv: plant.f(0.0, zz, vv), argnums=(0, 1))(z0, v0)
+    assert torch.equal(Az, Az_ref) and torch.equal(Bz, Bz_ref)
+    assert not A.requires_grad and not Az.requires_grad

@@ -119,3 +119,28 @@ def test_acceptance_checks_and_report(quick_run):
     out, _, r = quick_run
     assert r["acceptance_checks"] and all(c["passed"] for c in r["acceptance_checks"].values()), r["acceptance_checks"]
     check_report(out)
+
+
+def test_lqr_reference_scipy_route_equals_python_control_bit_for_bit():
+    """experiments/_lqr_ref.py's SciPy route (the --quick runs' reference) is what python-control computes."""
+    import control
+    import numpy as np
+    import sys
+    import torch
+    sys.path.insert(0, str(SCRIPT.parent))
+    from _lqr_ref import dlqr_gain, lqr_gain
+    from arrl_torch import consensus_network
+    from arrl_torch.systems.kundur import KundurGrid
+    grid = KundurGrid.from_case("d2asbeg")
+    red = grid.reduced()
+    system, st = consensus_network("table")
+    cases = [(red.A, red.B, grid.Q_paper(angle=100.0, speed=100.0), 1e4 * torch.eye(4, dtype=torch.float64)),
+             (system.A, system.B, st["Q"], st["R"])]
+    for A, B, Q, R in cases:
+        ref = control.lqr(A.numpy(), B.numpy(), Q.numpy(), R.numpy())[0]
+        assert np.array_equal(lqr_gain(A, B, Q, R, scipy=True), ref)
+        assert np.array_equal(lqr_gain(A, B, Q, R), ref)
+    rng = np.random.default_rng(0)
+    Ad, Bd = np.eye(6) + 0.01 * rng.standard_normal((6, 6)), 0.01 * np.eye(6)
+    ref = control.dlqr(Ad, Bd, 10 * np.eye(6), np.eye(6))[0]
+    assert np.array_equal(dlqr_gain(Ad, Bd, 10 * np.eye(6), np.eye(6), scipy=True), ref)

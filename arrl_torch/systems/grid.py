@@ -355,7 +355,8 @@ class FluxDecayGrid:
 
     # ------------------------------------------------------------------ linearisation
     def linearize(self, x: Optional[torch.Tensor] = None, v: Optional[torch.Tensor] = None):
-        """Jacobians of ``f`` by autograd (``torch.func.jacrev``).
+        """Jacobians of ``f`` by reverse-mode autograd (the computation of ``torch.func.jacrev``, see
+        :func:`_jacobian`).
 
         Parameters
         ----------
@@ -369,8 +370,7 @@ class FluxDecayGrid:
         """
         x = self.x_eq.clone() if x is None else x
         v = torch.zeros(self.m, dtype=x.dtype, device=x.device) if v is None else v
-        A, B = torch.func.jacrev(lambda xx, vv: self.f(0.0, xx, vv), argnums=(0, 1))(x, v)
-        return A.detach(), B.detach()
+        return _jacobian(lambda xx, vv: self.f(0.0, xx, vv), x, v)
 
     def modes(self, A: Optional[torch.Tensor] = None, *, state_names: Optional[List[str]] = None
               ) -> List[dict]:
@@ -667,5 +667,24 @@ class ReducedGridPlant:
         """``(A (n, n), B (n, m))`` at ``z = 0`` by autograd."""
         z = torch.zeros(self.n, dtype=self.dtype, device=self.device)
         v = torch.zeros(self.m, dtype=self.dtype, device=self.device)
-        A, B = torch.func.jacrev(lambda zz, vv: self.f(0.0, zz, vv), argnums=(0, 1))(z, v)
-        return A.detach(), B.detach()
+        return _jacobian(lambda zz, vv: self.f(0.0, zz, vv), z, v)
+
+
+def _jacobian(fun, x: torch.Tensor, v: torch.Tensor):
+    """Jacobians ``(d fun / dx (n_out, n), d fun / dv (n_out, m))`` of ``fun(x (n,), v (m,)) -> (n_out,)``.
+
+    Reverse mode, as ``torch.func.jacrev(fun, argnums=(0, 1))(x, v)`` computes them and bit for bit equal
+    to it (checked in tests/test_kundur.py): one backward pass per output row, vectorised by
+    ``torch.func.vmap`` over the rows of the identity, with ``create_graph=True`` as ``jacrev`` runs its
+    backward (``linalg.solve``'s backward then solves with ``A^H`` again instead of reusing the LU factors,
+    which moves the result at rounding level). Calling ``torch.autograd.grad`` directly spares the import of
+    ``torch._dynamo`` that ``jacrev`` triggers (1.5-3 s of CPU on first use).
+    """
+    x = x.detach().requires_grad_(True)
+    v = v.detach().requires_grad_(True)
+    with torch.enable_grad():
+        y = fun(x, v)
+    eye = torch.eye(y.shape[-1], dtype=y.dtype, device=y.device)
+    A, B = torch.func.vmap(lambda g: torch.autograd.grad(y, (x, v), g, retain_graph=True, create_graph=True,
+                                                          materialize_grads=True))(eye)
+    return A.detach(), B.detach()
