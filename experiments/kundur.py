@@ -96,6 +96,9 @@ def config_for(args) -> dict:
                 noise_level=args.noise_level, false_alarm=args.false_alarm,
                 n_calibration_runs=20 if quick else 400, n_test_runs=20 if quick else 400,
                 T_performance=6.0 if quick else 20.0,
+                # --quick: the kick responses at one RK4 step per 0.01 s sample (fastest closed-loop pole 40.5 rad/s:
+                # |lambda| h = 0.4), half the grid evaluations of the full run's 2 substeps
+                substeps_performance=1 if quick else 2,
                 nonlinear_attack=not quick, integration_sweep=[] if quick else [1, 2, 3, 5, 10, 20, 40],
                 # --quick: control.lqr's SciPy route without importing python-control (the same K, bit for bit)
                 lqr_reference=reference_name(quick))
@@ -419,7 +422,8 @@ def main(argv=None):
         if nl_att is not None:
             nl["attack"] = nl_att
     progress("nonlinear performance runs (0.05 rad kick of G3)")
-    perf = performance_runs(s, lin["K_alg1"], lin["K_arrl"], T=cfg["T_performance"])
+    perf = performance_runs(s, lin["K_alg1"], lin["K_arrl"], substeps=cfg.get("substeps_performance", 2),
+                            T=cfg["T_performance"])
     res["performance_nonlinear"] = perf[3]
     progress("figures")
     entry_errors = {"nominal": entry_error_pct(lin["K_alg1"], Kst), "arrl": entry_error_pct(lin["K_arrl"], Kst)}

@@ -85,6 +85,10 @@ def config_for(args) -> dict:
                 probe=dict(n_sines=40, band_rad_s=[1.0, 100.0], amplitude=1e-3, x0="amplitude * N(0, I), seed + 5"),
                 camouflage=dict(f="-0.3 (sin t + cos t + 0.02)", M=f"{CAMOUFLAGE_C} * K0"),
                 substeps_linear=2 if q else 20, substeps_check=None if q else 10, substeps_nonlinear=5,
+                # --quick: (a) learns from 0.02 s intervals (pairs of the 0.01 s samples, 2,000 rows for 1,083
+                # unknowns): half the rows of the least-squares QR, the same exploration (30 s of 0.02 s or 0.01 s
+                # intervals and 40 s at 1 substep gave a ConditioningError); the attack study keeps 0.01 s.
+                learn_samples_per_interval=2 if q else 1,
                 T_nonlinear=40.0, feedback_substeps=2, nonlinear_amplitudes=None if q else [1e-6, 1e-5, 1e-4, 3e-4],
                 attack=dict(kind="sines", amplitude=args.attack_amplitude, n_sines=5, band_rad_s=[0.5, 5.0],
                             seed=args.seed + 1),
@@ -279,9 +283,13 @@ def linear_learning(s, cfg, progress):
     d_nom, d_arrl = pick(data, (0, 0)).without_camouflage_record(), pick(data, (1, 0))
     s["scale"] = 1.0 / traj.x[0, 0].pow(2).mean(0).sqrt()                  # 1 / RMS of each state (nominal run)
     Q, R, K0, Kst = s["Q"], s["R"], s["K0"], s["K_model"]
-    progress("(a) learning: Algorithm 1 (nominal) and the reduced ARRL (camouflaged)")
-    r1, K1 = learn_n(d_nom, s["scale"], Q, R, K0, "alg1")
-    ra, Ka = learn_n(d_arrl, s["scale"], Q, R, K0, "reduced")
+    k = cfg.get("learn_samples_per_interval", 1)
+    ld = data if k == 1 else interval_data(traj, samples_per_interval=k)   # the learner's intervals
+    l_nom, l_arrl = (d_nom, d_arrl) if k == 1 else (pick(ld, (0, 0)).without_camouflage_record(), pick(ld, (1, 0)))
+    progress(f"(a) learning: Algorithm 1 (nominal) and the reduced ARRL (camouflaged), {l_nom.L} intervals of "
+             f"{l_nom.T:g} s")
+    r1, K1 = learn_n(l_nom, s["scale"], Q, R, K0, "alg1")
+    ra, Ka = learn_n(l_arrl, s["scale"], Q, R, K0, "reduced")
     out = {"K_alg1": K1, "K_arrl": Ka, "rel_error_alg1": rel_fro(K1, Kst), "rel_error_arrl": rel_fro(Ka, Kst),
            "rank": {"alg1": [r1.rank, r1.required_rank], "arrl": [ra.rank, ra.required_rank]},
            "cond": {"alg1": r1.cond, "arrl": ra.cond}, "iterations": {"alg1": r1.iterations, "arrl": ra.iterations},
@@ -292,6 +300,7 @@ def linear_learning(s, cfg, progress):
            "K_error_estimate_learn": {"alg1": float(r1.K_error_estimate), "arrl": float(ra.K_error_estimate)},
            "data_rel_error": float(d_nom.rel_error) if d_nom.rel_error is not None else None,
            "intervals": d_nom.L, "exploration_s": cfg["T_arrl"], "interval_s": cfg["dt"],
+           **({} if k == 1 else {"learn_intervals": l_nom.L, "learn_interval_s": l_nom.T}),
            "exploration_max_abs": traj.x[:, 0].abs().amax(-2)}
     if cfg["substeps_check"]:
         # A posteriori error estimate from the data alone (Richardson, RK4 is 4th order): the same exploration
