@@ -239,8 +239,10 @@ class ResidualDetector:
         S2 = torch.diag(sig ** 2)
         Sigma = S2 + Phi @ S2 @ Phi.T
         Sigma_inv = torch.linalg.inv(0.5 * (Sigma + Sigma.T))
-        from scipy import stats                 # imported here: scipy.stats costs ~1 s of start-up
-        thr = float(stats.chi2.isf(false_alarm / N, n))
+        # The chi2(n) upper quantile: scipy.special.chdtri is what scipy.stats.chi2.isf evaluates (the same
+        # float, tests/test_detect.py), without importing scipy.stats (0.5-1 s of CPU).
+        from scipy.special import chdtri
+        thr = float(chdtri(n, false_alarm / N))
         drift = float(n + 2 * math.sqrt(2 * n)) if cusum_drift is None else float(cusum_drift)
         return cls(Phi, Sigma_inv, sig, float(dt), (t0, t1), float(false_alarm), thr, drift)
 

@@ -152,3 +152,12 @@ def test_residual_energy_detector_against_scipy_cumulative_trapezoid():
     assert bool(det.alarm(torch.tensor(t), torch.tensor(r_bad))[0, 11])
     with pytest.raises(ValueError, match="threshold"):
         ResidualEnergyDetector(0.0)
+
+
+@pytest.mark.parametrize("n", [2, 4, 6, 15, 38])
+@pytest.mark.parametrize("alpha", [1e-2 / 400, 1e-2 / 2000, 1e-3, 0.05 / 37])
+def test_threshold_is_scipy_stats_chi2_isf_bit_for_bit(n, alpha):
+    """The detector's threshold comes from scipy.special.chdtri (no scipy.stats import): the same float as
+    scipy.stats.chi2.isf."""
+    from scipy.special import chdtri
+    assert float(chdtri(n, alpha)) == float(scipy.stats.chi2.isf(alpha, n))
