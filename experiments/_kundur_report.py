@@ -174,8 +174,9 @@ def write_report(path, r: dict, cfg: dict, grid, captions: dict) -> None:
           f"the linearisation, {nl['substeps']} RK4 substeps per sample. Headline amplitude {nl['amplitude']:g} pu: "
           f"Algorithm 1 {g(nl['rel_error_alg1'])}, ARRL {g(nl['rel_error_arrl'])}; with an antithetic pair of "
           f"explorations (below) {g(nl['rel_error_alg1_antithetic'])} / {g(nl['rel_error_arrl_antithetic'])}.", "",
-          "| amplitude (pu) | max angle dev (rad) | max Efd dev (pu) | Alg. 1 (5 s) | ARRL (8 s) | "
-          "Alg. 1, antithetic (2 x 5 s) | ARRL, antithetic (2 x 8 s) | LS eavesdropper error (nominal) |",
+          f"| amplitude (pu) | max angle dev (rad) | max Efd dev (pu) | Alg. 1 (5 s) | ARRL ({nl.get('T_arrl', 8.0):g} s) | "
+          f"Alg. 1, antithetic (2 x 5 s) | ARRL, antithetic (2 x {nl.get('T_arrl', 8.0):g} s) | "
+          "LS eavesdropper error (nominal) |",
           "|---|---|---|---|---|---|---|---|"]
     for e in nl["amplitude_sweep"]:
         L.append(f"| {e['amplitude']:g} | {e['max_abs_angle_rad']:.2e} | {e['max_abs_Efd_pu']:.3g} | "

@@ -99,6 +99,9 @@ def config_for(args) -> dict:
                 # --quick: the kick responses at one RK4 step per 0.01 s sample (fastest closed-loop pole 40.5 rad/s:
                 # |lambda| h = 0.4), half the grid evaluations of the full run's 2 substeps
                 substeps_performance=1 if quick else 2,
+                # --quick: (b) explores the nonlinear grid for 5 s (ARRL too; the full run 8 s): the ARRL error
+                # 2.0e-2 at 1e-3 pu (7.7e-3 on 8 s), fitted exponents 1.02 / 1.84 antithetic (0.99 / 1.96 on 8 s)
+                **({"T_nonlinear": 5.0} if quick else {}),
                 nonlinear_attack=not quick, integration_sweep=[] if quick else [1, 2, 3, 5, 10, 20, 40],
                 # --quick: control.lqr's SciPy route without importing python-control (the same K, bit for bit)
                 lqr_reference=reference_name(quick))
@@ -161,15 +164,16 @@ def scaled_probe(unit: SumOfSines, amplitudes) -> SumOfSines:
     return SumOfSines(a.reshape(*a.shape, 1, 1) * unit.amplitude, unit.freq, unit.phase)
 
 
-def explore(plant, s, cfg, amplitudes, substeps):
-    """One batched exploration of 8 s: batch ``(2, n_amp)``, design 0 without camouflage (nominal, its first
-    5 s are used), design 1 with ``F(t) = f(t) M`` (ARRL). Returns the trajectory and its interval data."""
+def explore(plant, s, cfg, amplitudes, substeps, T=None):
+    """One batched exploration of ``T`` (default ``T_arrl``, 8 s): batch ``(2, n_amp)``, design 0 without
+    camouflage (nominal, its first 5 s are used), design 1 with ``F(t) = f(t) M`` (ARRL). Returns the trajectory
+    and its interval data."""
     n_amp = len(amplitudes)
     probe = scaled_probe(s["probe_unit"], amplitudes)                          # (n_amp, 4, k)
     M = torch.stack([torch.zeros_like(s["M"]), s["M"]]).unsqueeze(1)           # (2, 1, 4, 15)
     cam = ScalarCamouflage(paper_f, M)
     x0 = torch.zeros(2, n_amp, plant.n, dtype=s["A"].dtype)
-    n_samples = int(round(cfg["T_arrl"] / cfg["dt"]))
+    n_samples = int(round((cfg["T_arrl"] if T is None else T) / cfg["dt"]))
     traj = simulate(plant, x0, dt=cfg["dt"], n_samples=n_samples, substeps=substeps, probe=probe, camouflage=cam,
                     K=s["K0"], gamma=s["gamma"])
     return traj, interval_data(traj)
@@ -245,9 +249,10 @@ def nonlinear_learning(s, cfg, progress):
     plant = s["grid"].reduced_plant()
     amps = list(cfg["nonlinear_amplitudes"])
     n_amp = len(amps)
-    progress(f"(b) nonlinear grid: batched exploration 8 s, amplitudes +-{amps} "
+    T_nl = cfg.get("T_nonlinear", cfg["T_arrl"])
+    progress(f"(b) nonlinear grid: batched exploration {T_nl:g} s, amplitudes +-{amps} "
              f"({cfg['substeps_nonlinear']} RK4 substeps)")
-    traj, data = explore(plant, s, cfg, amps + [-a for a in amps], cfg["substeps_nonlinear"])
+    traj, data = explore(plant, s, cfg, amps + [-a for a in amps], cfg["substeps_nonlinear"], T=T_nl)
     n_nom = int(round(cfg["T_nominal"] / cfg["dt"]))
     Q, R, K0, Kst = s["Q"], s["R"], s["K0"], s["K_model"]
 
@@ -290,7 +295,7 @@ def nonlinear_learning(s, cfg, progress):
            "rel_error_alg1_antithetic": h["rel_error_alg1_antithetic"],
            "rel_error_arrl_antithetic": h["rel_error_arrl_antithetic"],
            "amplitude_sweep": sweep, "scaling_fit": {k: v for k, v in fits.items() if v is not None},
-           "substeps": cfg["substeps_nonlinear"]}
+           "substeps": cfg["substeps_nonlinear"], "T_arrl": T_nl}
     runs = {"plant": plant, "learned": learned, "headline": head, "traj": traj}
     return out, runs
 
