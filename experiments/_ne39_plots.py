@@ -208,9 +208,13 @@ def write_report(path, r, cfg):
                    for c in r["acceptance_checks"].values()])
     L += report_data(r)
     L += ["", "## Power flow", "", f"Newton-Raphson from the table's stored voltages, reactive limits off, "
-          f"{pf['iterations']} iterations, max mismatch {pf['max_mismatch']:.1e} pu (recomputed). pandapower from "
-          f"the same data: " + (f"max |dV| {pf['pandapower']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
-                                f"{pf['pandapower']['max_abs_dva_rad']:.1e} rad." if pf["pandapower"] else "not installed."),
+          f"{pf['iterations']} iterations, max mismatch {pf['max_mismatch']:.1e} pu (recomputed). " + (
+              f"pandapower from the same data: max |dV| {pf['pandapower']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
+              f"{pf['pandapower']['max_abs_dva_rad']:.1e} rad." if pf["pandapower"] else
+              f"An independent solver on the same data (--quick: {pf['independent_flow']['reference']}): max |dV| "
+              f"{pf['independent_flow']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
+              f"{pf['independent_flow']['max_abs_dva_rad']:.1e} rad." if pf.get("independent_flow") else
+              "pandapower: not installed."),
           "The table's loads give a lower voltage profile than its stored solution (bus 7 at "
           f"{pf['vm'][6]:.3f} pu: its 8.40 pu reactive load is ten times MATPOWER's); figure `ne39_power_flow.png`.", ""]
     L += md_table(["bus", "type", "V (pu)", "theta (deg)", "P_G (pu)", "Q_G (pu)"],

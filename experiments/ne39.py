@@ -188,26 +188,63 @@ def q_limit_check(case, pf) -> dict:
                 binding=[k for k, q, lo, hi in rows if not lo <= q <= hi])
 
 
-def matpower_comparison(case, tol=1e-3):
-    """Where the case table differs from MATPOWER's case39 as pandapower ships it
-    (``pandapower.networks.case39()``): loads (net of bus 29's injection), bus shunts, bus types and PV
-    set-points, per bus, in pu on 100 MVA; None without pandapower."""
+CASE39_TABLES = ("bus", "load", "shunt", "gen", "ext_grid")
+
+
+def case39_tables_pandapower() -> dict | None:
+    """MATPOWER's case39 as pandapower ships it (``pandapower.networks.case39()``): the tables of
+    :data:`CASE39_TABLES`, each ``(index, list of row dicts)``; None without pandapower."""
     try:
         import pandapower.networks as pn
     except ImportError:
         return None
-    net, base = pn.case39(), case["base_mva"]
-    name = {int(i): int(net.bus.name[i]) for i in net.bus.index}        # pandapower index -> bus number
+    net = pn.case39()
+    return {k: ([int(i) for i in getattr(net, k).index], getattr(net, k).to_dict("records")) for k in CASE39_TABLES}
+
+
+def case39_tables_json() -> dict | None:
+    """The same tables read from the file ``pandapower.networks.case39()`` loads (pandapower's JSON: one
+    DataFrame per table, orient "split"), without importing pandapower (about 1.5 s of CPU with the network it
+    builds); None when the package or the file is not there or its format is not that one (the caller then
+    uses :func:`case39_tables_pandapower`). tests/test_ne39.py checks the two give the same comparison."""
+    import importlib.util
+    spec = importlib.util.find_spec("pandapower")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = pathlib.Path(list(spec.submodule_search_locations)[0]) / "networks" / "power_system_test_case_jsons" / "case39.json"
+    try:
+        obj = json.loads(path.read_text())["_object"]
+        out = {}
+        for k in CASE39_TABLES:
+            if obj[k].get("orient") != "split":
+                return None
+            t = json.loads(obj[k]["_object"])
+            out[k] = ([int(i) for i in t["index"]], [dict(zip(t["columns"], row)) for row in t["data"]])
+        return out
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+
+
+def matpower_comparison(case, tol=1e-3, *, tables=None):
+    """Where the case table differs from MATPOWER's case39 as pandapower ships it
+    (``pandapower.networks.case39()``): loads (net of bus 29's injection), bus shunts, bus types and PV
+    set-points, per bus, in pu on 100 MVA; None without pandapower. ``tables``: the case39 tables
+    (:func:`case39_tables_json`, the --quick route), default :func:`case39_tables_pandapower`."""
+    tables = case39_tables_pandapower() if tables is None else tables
+    if tables is None:
+        return None
+    base = case["base_mva"]
+    name = {i: int(row["name"]) for i, row in zip(*tables["bus"])}     # pandapower index -> bus number
     mp = {b: {"p_load": 0.0, "q_load": 0.0, "b_shunt": 0.0, "type": "pq", "vm": None} for b in name.values()}
-    for _, ld in net.load.iterrows():
-        mp[name[int(ld.bus)]]["p_load"] += ld.p_mw / base
-        mp[name[int(ld.bus)]]["q_load"] += ld.q_mvar / base
-    for _, sh in net.shunt.iterrows():
-        mp[name[int(sh.bus)]]["b_shunt"] -= sh.q_mvar / base               # pandapower: q_mvar > 0 absorbs
-    for _, g_ in net.gen.iterrows():
-        mp[name[int(g_.bus)]].update(type="pv", vm=float(g_.vm_pu))
-    for _, eg in net.ext_grid.iterrows():
-        mp[name[int(eg.bus)]].update(type="slack", vm=float(eg.vm_pu))
+    for ld in tables["load"][1]:
+        mp[name[int(ld["bus"])]]["p_load"] += ld["p_mw"] / base
+        mp[name[int(ld["bus"])]]["q_load"] += ld["q_mvar"] / base
+    for sh in tables["shunt"][1]:
+        mp[name[int(sh["bus"])]]["b_shunt"] -= sh["q_mvar"] / base         # pandapower: q_mvar > 0 absorbs
+    for g_ in tables["gen"][1]:
+        mp[name[int(g_["bus"])]].update(type="pv", vm=float(g_["vm_pu"]))
+    for eg in tables["ext_grid"][1]:
+        mp[name[int(eg["bus"])]].update(type="slack", vm=float(eg["vm_pu"]))
     rows = []
     for b in case["buses"]:
         m, k = mp[b["id"]], b["id"]
@@ -226,7 +263,10 @@ def matpower_comparison(case, tol=1e-3):
                 q_limits=bool(case["power_flow_options"]["q_limits"]))
 
 
-def power_flow_summary(grid):
+def power_flow_summary(grid, quick: bool = False):
+    """The solved flow, its recomputed mismatch and the cross-check against an independent solver: pandapower
+    (full run) or, with ``quick``, :func:`scipy_flow_check` (the same data, SciPy's root finder, no pandapower
+    import: about 1 s of CPU less)."""
     pf = grid.pf
     S = pf.V * np.conj(pf.Ybus @ pf.V)
     spec = np.array([complex(b.get("p_gen", 0) - b.get("p_load", 0), (b.get("q_gen", 0) if b["type"] == "pq" else 0)
@@ -235,6 +275,10 @@ def power_flow_summary(grid):
     mis += [abs((S - spec)[k].imag) for k, t in enumerate(pf.types) if t == "pq"]
     out = dict(bus=pf.bus_ids, type=pf.types, vm=pf.vm, va_deg=pf.va_deg, p_gen=pf.p_gen, q_gen=pf.q_gen,
                max_mismatch=float(max(mis)), iterations=pf.iterations, q_limits=False)
+    if quick:
+        out["pandapower"] = None
+        out["independent_flow"] = scipy_flow_check(grid.case, pf)
+        return out
     try:                          # cross-check: pandapower built from the same data (MATPOWER-format converter)
         out["pandapower"] = pandapower_check(grid.case, pf)
     except ImportError:
@@ -242,17 +286,75 @@ def power_flow_summary(grid):
     return out
 
 
-def pandapower_check(case, pf):
-    import pandapower as pp
-    from pandapower.converter.pypower import from_ppc
+def matpower_arrays(case) -> dict:
+    """The case in MATPOWER's format (``bus``, ``gen``, ``branch`` arrays, MW / Mvar on ``baseMVA``): what
+    :func:`pandapower_check` converts and :func:`scipy_flow_check` solves. Bus 29's table ``Qg`` is a constant
+    injection (net of its reactive load)."""
     base, T = case["base_mva"], {"slack": 3, "pv": 2, "pq": 1}
     bus = [[b["id"], T[b["type"]], b["p_load"] * base, (b["q_load"] - (b["q_gen"] if b["type"] == "pq" else 0)) * base,
             b["g_shunt"] * base, b["b_shunt"] * base, 1, b["vm"], b["va_deg"], 345.0, 1, 2.0, 0.0] for b in case["buses"]]
     gen = [[b["id"], b["p_gen"] * base, 0, 1e5, -1e5, b["vm"], base, 1, 1e5, -1e5] for b in case["buses"] if b["type"] != "pq"]
     br = [[r["from"], r["to"], r["r"], r["x"], r["b"], 0, 0, 0, 0.0 if r["tap"] == 1.0 else r["tap"], r["shift_deg"], 1,
            -360, 360] for r in case["branches"]]
-    net = from_ppc(dict(version="2", baseMVA=base, bus=np.array(bus, float), gen=np.array(gen, float),
-                        branch=np.array(br, float)), f_hz=case["frequency_hz"], validate_conversion=False)
+    return dict(version="2", baseMVA=base, bus=np.array(bus, float), gen=np.array(gen, float),
+                branch=np.array(br, float))
+
+
+def scipy_flow_check(case, pf) -> dict:
+    """The flow of :func:`matpower_arrays` solved independently of ``arrl_torch.systems.powerflow``: the bus
+    admittance matrix built here from the branch table (MATPOWER's branch model: series ``1 / (r + jx)``, line
+    charging ``b / 2`` at each end, off-nominal tap ``tap e^{j shift}`` on the from side) and the bus shunts, the
+    mismatch equations (P at PV and PQ buses, Q at PQ buses) solved from a flat start by
+    ``scipy.optimize.root`` (MINPACK's hybrid Powell method, finite-difference Jacobian; not Newton-Raphson).
+    Returns the largest voltage and angle differences to ``pf`` and the solver's own mismatch (pu)."""
+    from scipy.optimize import root
+    ppc = matpower_arrays(case)
+    base, bus, gen, br = ppc["baseMVA"], ppc["bus"], ppc["gen"], ppc["branch"]
+    ix = {int(b): i for i, b in enumerate(bus[:, 0])}
+    nb = len(ix)
+    f, t = (np.array([ix[int(b)] for b in br[:, c]]) for c in (0, 1))
+    ys = 1.0 / (br[:, 2] + 1j * br[:, 3])
+    tap = np.where(br[:, 8] == 0.0, 1.0, br[:, 8]) * np.exp(1j * np.deg2rad(br[:, 9]))
+    ytt = ys + 0.5j * br[:, 4]
+    Y = np.zeros((nb, nb), complex)
+    np.add.at(Y, (f, f), ytt / (tap * np.conj(tap)))
+    np.add.at(Y, (f, t), -ys / np.conj(tap))
+    np.add.at(Y, (t, f), -ys / tap)
+    np.add.at(Y, (t, t), ytt)
+    Y[np.arange(nb), np.arange(nb)] += (bus[:, 4] + 1j * bus[:, 5]) / base
+    gi = np.array([ix[int(b)] for b in gen[:, 0]])
+    spec = -(bus[:, 2] + 1j * bus[:, 3]) / base                            # generation minus load, pu
+    np.add.at(spec, gi, gen[:, 1] / base)
+    types = bus[:, 1].astype(int)
+    ang, mag = types != 3, types == 1                                      # unknown angles, unknown magnitudes
+    vm = np.ones(nb)
+    vm[gi] = gen[:, 5]                                                     # PV and slack set-points
+    va = np.full(nb, np.deg2rad(bus[types == 3, 8][0]))                    # flat start at the slack's angle
+    na = int(ang.sum())
+
+    def state(z):
+        a, m = va.copy(), vm.copy()
+        a[ang], m[mag] = z[:na], z[na:]
+        return a, m
+
+    def mismatch(z):
+        a, m = state(z)
+        V = m * np.exp(1j * a)
+        S = V * np.conj(Y @ V) - spec
+        return np.concatenate([S.real[ang], S.imag[mag]])
+
+    sol = root(mismatch, np.concatenate([va[ang], vm[mag]]), method="hybr", options=dict(xtol=1e-14))
+    a, m = state(sol.x)
+    return dict(reference="scipy.optimize.root (hybr) on the MATPOWER-format data, Y-bus built in experiments/ne39.py",
+                converged=bool(sol.success), max_mismatch_pu=float(np.abs(mismatch(sol.x)).max()),
+                max_abs_dvm_pu=float(np.abs(m - pf.vm).max()),
+                max_abs_dva_rad=float(np.abs(a - np.deg2rad(pf.va_deg)).max()))
+
+
+def pandapower_check(case, pf):
+    import pandapower as pp
+    from pandapower.converter.pypower import from_ppc
+    net = from_ppc(matpower_arrays(case), f_hz=case["frequency_hz"], validate_conversion=False)
     pp.runpp(net, algorithm="nr", init="flat", tolerance_mva=1e-10, enforce_q_lims=False, numba=False)
     vm, va = net.res_bus.vm_pu.values, np.deg2rad(net.res_bus.va_degree.values)
     return dict(max_abs_dvm_pu=float(np.abs(vm - pf.vm).max()),
@@ -583,6 +685,12 @@ def acceptance(r, cfg) -> dict:
     if pp_ is not None:                  # pandapower is optional; without it the cross-check is not claimed
         rows += [("pandapower_dv", "pandapower max dV (pu)", pp_["max_abs_dvm_pu"], PANDAPOWER_ATOL),
                  ("pandapower_dtheta", "pandapower max dtheta (rad)", pp_["max_abs_dva_rad"], PANDAPOWER_ATOL)]
+    ind = r["power_flow"].get("independent_flow")
+    if ind is not None:                  # --quick: the SciPy solver on the same data (scipy_flow_check)
+        rows += [("independent_flow_dv", "independent flow (SciPy root, own Y-bus) max dV (pu)",
+                  ind["max_abs_dvm_pu"] if ind["converged"] else None, PANDAPOWER_ATOL),
+                 ("independent_flow_dtheta", "independent flow (SciPy root, own Y-bus) max dtheta (rad)",
+                  ind["max_abs_dva_rad"] if ind["converged"] else None, PANDAPOWER_ATOL)]
     rows += [("equilibrium", "norm of f(x_eq, 0)", r["equilibrium_residual"], EQ_TOL),
              ("jacobian", "autograd Jacobian vs central differences (rel.)", r["jacobian_fd_error"], FD_RTOL),
              ("gain_alg1", "K_alg1 vs control.lqr (rel.)", r["rel_error_alg1"], GAIN_TOL[q]),
@@ -646,10 +754,11 @@ def study(args, cfg, run, progress):
     res = {"config": cfg, "provenance": provenance(), "state_names": names, "A": A, "B": B, "Q": s["Q"],
            "R": s["R"], "K0": s["K0"], "x_eq": grid.x_eq, "K_model_based": s["K_model"],
            "K_model_based_torch_vs_control": float((s["K_torch"] - s["K_model"]).abs().max()),
-           "camouflage_gamma": s["gamma"], "power_flow": power_flow_summary(grid),
+           "camouflage_gamma": s["gamma"], "power_flow": power_flow_summary(grid, cfg["quick"]),
            "equilibrium_residual": float(torch.linalg.norm(grid.f(0.0, grid.x_eq, torch.zeros(grid.m, dtype=A.dtype)))),
            "jacobian_fd_error": jacobian_check(grid), "modes": mode_rows(grid, A, names),
-           "matpower_case39": matpower_comparison(grid.case)}
+           # --quick: case39's tables from pandapower's file without importing pandapower (case39_tables_json)
+           "matpower_case39": matpower_comparison(grid.case, tables=case39_tables_json() if cfg["quick"] else None)}
     res["power_flow"]["q_limit_check"] = q_limit_check(grid.case, res["power_flow"])
     keep = None if cfg["quick"] else out
     lin, runs = cached(keep, "linear", args.resume, lambda: linear_learning(s, cfg, progress))

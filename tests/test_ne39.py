@@ -1,5 +1,7 @@
 """New England 39-bus grid through the generic flux-decay model: data conversion, equilibrium, network
 solution, Jacobians, modes, coordinates, gains; and the generic model against KundurGrid."""
+import pathlib
+
 import numpy as np
 import pytest
 import torch
@@ -223,3 +225,32 @@ def test_generic_grid_is_kundur_grid(case):
     assert torch.equal(k.reduced().A, g.reduced().A) and torch.equal(k.reduced().B, g.reduced().B)
     assert [m["kind"] for m in k.modes()] == [m["kind"] for m in g.modes()]
     assert FluxDecayGrid(case).ref == [mc["bus"] for mc in k.case["machines"]].index(k.pf.bus_ids[k.pf.types.index("slack")])
+
+
+def test_quick_routes_match_pandapower():
+    """ne39.py --quick's cross-checks without pandapower: the SciPy power flow on the MATPOWER-format data agrees
+    with pandapower on it (and with the package's flow), and case39's tables read from pandapower's file give
+    the comparison that pandapower.networks.case39() gives."""
+    pytest.importorskip("pandapower")
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    import ne39
+    from arrl_torch.systems.grid import FluxDecayGrid
+    g = FluxDecayGrid("ne39")
+    ind, ref = ne39.scipy_flow_check(g.case, g.pf), ne39.pandapower_check(g.case, g.pf)
+    assert ind["converged"] and ind["max_mismatch_pu"] < 1e-10
+    assert ind["max_abs_dvm_pu"] < 1e-10 and ind["max_abs_dva_rad"] < 1e-10
+    assert abs(ind["max_abs_dvm_pu"] - ref["max_abs_dvm_pu"]) < 1e-12
+    assert abs(ind["max_abs_dva_rad"] - ref["max_abs_dva_rad"]) < 1e-12
+    tables = ne39.case39_tables_json()
+    assert tables is not None
+    a, b = ne39.matpower_comparison(g.case, tables=tables), ne39.matpower_comparison(g.case)
+    assert a["differences"] and len(a["differences"]) == len(b["differences"])
+    for ra, rb in zip(a["differences"], b["differences"]):
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            if isinstance(ra[k], float):
+                assert ra[k] == pytest.approx(rb[k], rel=1e-12, abs=1e-15), (ra, rb)
+            else:
+                assert ra[k] == rb[k], (ra, rb)
+    assert {k: v for k, v in a.items() if k != "differences"} == {k: v for k, v in b.items() if k != "differences"}
