@@ -105,3 +105,34 @@ def test_the_study_list_matches_the_scripts():
     assert len(names) == len(set(names)) == 9
     for _, script, _ in runner.STUDIES:
         assert (ROOT / "experiments" / script).is_file()
+
+
+def test_shared_mathtext_cache_writes_the_same_png_bytes(tmp_path, monkeypatch):
+    """experiments/_plots.share_mathtext_cache (one mathtext parse cache for the figures of every study in the
+    process) changes no pixel: a log-axis figure with mathtext labels, saved before and after installing it."""
+    import io
+    import sys
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import numpy as np
+    from matplotlib import mathtext
+    import _plots
+    monkeypatch.setattr(mathtext.MathTextParser, "_parse_cached", mathtext.MathTextParser._parse_cached)
+    monkeypatch.setattr(mathtext.MathTextParser, "_arrl_shared_cache", False, raising=False)
+
+    def png():
+        plt = _plots.style()
+        fig, ax = plt.subplots()
+        t = np.linspace(0.0, 10.0, 200)
+        ax.semilogy(t, 1e-6 + np.abs(np.sin(t)), label=r"$\|x_k\|$")
+        ax.set_ylabel(r"$\|K_k - K^*\|_F$")
+        ax.legend()
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", **_plots.PNG_OPTIONS)
+        plt.close(fig)
+        return buf.getvalue()
+
+    before = png()
+    assert _plots.share_mathtext_cache()
+    assert png() == before and png() == before        # a cold and a warm shared cache
+    assert "_plots" in sys.modules
