@@ -208,9 +208,13 @@ def write_report(path, r, cfg):
                    for c in r["acceptance_checks"].values()])
     L += report_data(r)
     L += ["", "## Power flow", "", f"Newton-Raphson from the table's stored voltages, reactive limits off, "
-          f"{pf['iterations']} iterations, max mismatch {pf['max_mismatch']:.1e} pu (recomputed). pandapower from "
-          f"the same data: " + (f"max |dV| {pf['pandapower']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
-                                f"{pf['pandapower']['max_abs_dva_rad']:.1e} rad." if pf["pandapower"] else "not installed."),
+          f"{pf['iterations']} iterations, max mismatch {pf['max_mismatch']:.1e} pu (recomputed). " + (
+              f"pandapower from the same data: max |dV| {pf['pandapower']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
+              f"{pf['pandapower']['max_abs_dva_rad']:.1e} rad." if pf["pandapower"] else
+              f"An independent solver on the same data (--quick: {pf['independent_flow']['reference']}): max |dV| "
+              f"{pf['independent_flow']['max_abs_dvm_pu']:.1e} pu, max |dtheta| "
+              f"{pf['independent_flow']['max_abs_dva_rad']:.1e} rad." if pf.get("independent_flow") else
+              "pandapower: not installed."),
           "The table's loads give a lower voltage profile than its stored solution (bus 7 at "
           f"{pf['vm'][6]:.3f} pu: its 8.40 pu reactive load is ten times MATPOWER's); figure `ne39_power_flow.png`.", ""]
     L += md_table(["bus", "type", "V (pu)", "theta (deg)", "P_G (pu)", "Q_G (pu)"],
@@ -230,7 +234,9 @@ def write_report(path, r, cfg):
           f"{cfg['probe']['band_rad_s'][1]:g} rad/s, amplitude {cfg['probe']['amplitude']:g} pu, from a random initial state "
           f"of the same size (`x0 = a N(0, I)`), around `K0`; {lin['intervals']} intervals of {cfg['dt']:g} s "
           f"({cfg['T_arrl']:g} s, time-bandwidth bound {2 * cfg['probe']['band_rad_s'][1] * cfg['T_arrl'] / math.pi:.0f}); "
-          f"{cfg['substeps_linear']} RK4 substeps per interval; camouflage `F(t) = f(t) 0.3 K0` with `||F(t)|| <= gamma = "
+          f"{cfg['substeps_linear']} RK4 substeps per interval"
+          + (f" (the learner merges them into {lin['learn_intervals']} intervals of {lin['learn_interval_s']:g} s)"
+             if "learn_intervals" in lin else "") + "; camouflage `F(t) = f(t) 0.3 K0` with `||F(t)|| <= gamma = "
           f"{r['camouflage_gamma']:.4g}`. The rank of `[Ixx Ixu]` is bounded by the time-bandwidth product of the "
           "data, about `2 w_max T / pi` (products of the probe's sines reach `2 w_max`): 15 s of a 1-100 rad/s probe "
           "give rank ~ 935 < 1,083 whatever the interval length. From the equilibrium, machine 10's E'q (no exciter, "
