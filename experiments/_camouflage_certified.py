@@ -23,13 +23,19 @@ def cert_config(quick: bool, system: str) -> dict:
     if quick:
         # A smoke run: one designer step, the coarse attack-window step 0.1 s on the consensus network (its loops are
         # slower than 11 rad/s) for the class numbers and the learned attackers; the model-free bound is grid-free,
-        # in --quick with 8 golden-section steps on the multiplier and the escape tested at 25 times (a valid bound,
+        # in --quick with 8 golden-section steps on the multiplier and the escape tested at 12 times (a valid bound,
         # 0.03-0.13 % above the default's on both systems; its Riccati solves were most of the quick run's CPU at the
-        # defaults 36 and 100). The secrets are normalised, and the learned attackers' explorations run, at the
+        # defaults 36 and 100; at 12 and 25 times the same multipliers pass the escape test, so the same bounds, for
+        # every design's hypotheses of this configuration, at half the Riccati steps). The secrets are normalised, and the learned attackers' explorations run, at the
         # optimiser's 2 RK4 substeps (full run: the evaluation accuracy; on the grid its 20 substeps made these
-        # explorations a third of the remaining time).
+        # explorations a third of the remaining time). The grid's attack window at 0.05 s (as its quick assessment,
+        # experiments/camouflage_design.py `config`; 0.02 s made the window's Gramians half of this section's time).
+        # The Stackelberg draw handed to the other studies is evaluated on whole grids (draw_on_grid; the same values
+        # up to 1 ulp): time by time, the grid's 20-substep exploration of it took 2.5 s of CPU, an exploration on
+        # the grid 0.4 s.
         return dict(cert_steps=0, game_rounds=1, br_steps=0, n_secret_pairs=1, attack_dt=0.1 if system == "consensus"
-                    else None, attackers=("ls",), frontier=(), model_free=dict(steps=25, iters=8), substeps=2)
+                    else 0.05, attackers=("ls",), frontier=(), model_free=dict(steps=12, iters=8), substeps=2,
+                    draw_on_grid=True)
     return dict(cert_steps=10, game_rounds=30, br_steps=5, n_secret_pairs=2, attack_dt=None,
                 attackers=tuple(LEARNED_ATTACKERS), frontier=(0.5, 1.0, 2.0))
 
@@ -98,7 +104,8 @@ def run_certified(P, cams, ccfg, mask, log) -> dict:
     # The designed camouflage itself, for the studies that run it on another plant (the nonlinear grid): the
     # secret's first draw, F_0(t) = s (C_0 + H(t)) (every draw is within gamma; the defender runs one of them).
     return dict(certified=certified, certified_details=details, learned_damage=learned, stackelberg=stack,
-                stackelberg_secret=secrets["stackelberg"], stackelberg_camouflage=secrets["stackelberg"].draw(STACKELBERG_DRAW))
+                stackelberg_secret=secrets["stackelberg"],
+                stackelberg_camouflage=secrets["stackelberg"].draw(STACKELBERG_DRAW, on_grid=ccfg.get("draw_on_grid", False)))
 
 
 def certified_checks(P, c: dict) -> tuple[dict, dict]:
@@ -130,21 +137,10 @@ def frontier(P, ccfg, mask, seed, log) -> dict:
         return {}
     log("frontier: certified damage against gamma per family")
     tg = P.t_grid()
-    m, n = P.m, P.n
-    g = torch.Generator().manual_seed(seed + 11)
-    C = torch.randn(1, m, n, generator=g, **DT64) * mask
-    kwf = dict(t0=P.t0, T_window=P.T_explore)
-    mlp0 = mlp_init(m, n, seed=seed + 11)
-    coef = torch.randn(1, m, n, 7, generator=g, **DT64) * mask[..., None]
-    coef[..., 0] = 0
-    parts = {"constant": None, "fourier": FourierCamouflage(coef, 1.0, tg, **kwf),
-             "piecewise_linear": PiecewiseLinearCamouflage(torch.randn(1, 9, m, n, generator=g, **DT64) * mask, 1.0,
-                                                           tg, **kwf),
-             "mlp": MLPCamouflage(mlp0, m, n, 1.0, tg, **kwf)}
+    C, parts = frontier_parts(P, mask, seed)
     out = {}
     gamma0, cap = P.gamma, abscissa_cap(P)
-    for fam, fc in parts.items():
-        tp = None if fc is None else RawTimePart(fc, m, n)
+    for fam, tp in parts.items():
         rows = []
         for k in ccfg["frontier"]:
             # the admissible support (14.4), as for the designs: the constants +-2C shrunk by rho until every
@@ -171,6 +167,26 @@ def frontier(P, ccfg, mask, seed, log) -> dict:
                 f"{'' if cert.resolved else ' UNRESOLVED'}  E/E0 {er:.4g}{'' if feasible else ' (infeasible)'}")
         out[fam] = rows
     return out
+
+
+def frontier_parts(P, mask, seed: int) -> tuple[torch.Tensor, dict]:
+    """The frontier's secrets per family (seeded, generator ``seed + 11``): ``(C (1, m, n), {family: shared time
+    part})``, the draws ``+-2 C`` of the masked random constant and one seeded time part per family on the
+    optimiser's exploration grid (:class:`RawTimePart`; ``None`` for the constant family): a Fourier series of 3
+    harmonics without its constant term, 9 piecewise-linear knots, an MLP (:func:`mlp_init`, seed ``seed + 11``)."""
+    tg = P.t_grid()
+    m, n = P.m, P.n
+    g = torch.Generator().manual_seed(seed + 11)
+    C = torch.randn(1, m, n, generator=g, **DT64) * mask
+    kwf = dict(t0=P.t0, T_window=P.T_explore)
+    mlp0 = mlp_init(m, n, seed=seed + 11)
+    coef = torch.randn(1, m, n, 7, generator=g, **DT64) * mask[..., None]
+    coef[..., 0] = 0
+    parts = {"constant": None, "fourier": FourierCamouflage(coef, 1.0, tg, **kwf),
+             "piecewise_linear": PiecewiseLinearCamouflage(torch.randn(1, 9, m, n, generator=g, **DT64) * mask, 1.0,
+                                                           tg, **kwf),
+             "mlp": MLPCamouflage(mlp0, m, n, 1.0, tg, **kwf)}
+    return C, {fam: None if fc is None else RawTimePart(fc, m, n) for fam, fc in parts.items()}
 
 
 class RawTimePart:

@@ -41,7 +41,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _camouflage_figures import figures, nonlinear_figure  # noqa: E402
 from _camouflage_report import report  # noqa: E402
 from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noqa: E402
-from _camouflage_certified import RawTimePart, cert_config, certified_checks, frontier, run_certified  # noqa: E402
+from _camouflage_certified import cert_config, certified_checks, frontier, frontier_parts, run_certified  # noqa: E402
 from _common import (Progress, add_sweep_arguments, atomic_path, check, importable, make_parser, prepare_out,  # noqa: E402
                      provenance, run, set_threads, write_json)
 from _report import write_report  # noqa: E402
@@ -98,13 +98,30 @@ def config(quick: bool, system: str = "consensus") -> dict:
         # A smoke run: one step of each optimiser, one game round, short attacker training (the acceptance
         # checks, the ISS bound and the learner's exactness, hold for any design).
         # The grid evaluates at 20 substeps, as in the full run: its fast exciter modes leave the learned K 5e-5
-        # off at 5 substeps and 2.9e-6 at 10 (measured in this quick configuration; acceptance 1e-6).
+        # off at 5 substeps and 2.9e-6 at 10 (measured in this quick configuration; acceptance 1e-6). A shorter
+        # exploration does not help: at 20 substeps the learned K is 5e-6 off with 400 samples (cond_none 2.9e6)
+        # and 2e-5 with 300 (3e7), the grid's slow modes being barely excited in 3-4 s.
+        # The attack window's RK4 step (attack_dt in the optimisers, attack_dt_eval in the assessment): 0.1 s on
+        # the consensus network (its closed loop is slower than 11 rad/s: the undefended covert damage moves by
+        # 3e-7 relative against 0.01 s), 0.05 s on the grid (fastest closed-loop mode 40.5 rad/s, h lambda = 2 is
+        # inside RK4's stability interval; the undefended damage moves by 8e-5 relative against 0.01 s; 0.1 s
+        # diverges), instead of 0.02 s: the window's Gramians were most of the certified section's time.
+        adt = 0.05 if system == "kundur" else 0.1
         return dict(K=2, constant_steps=1, id_steps=1, id_starts=1, game_rounds=1, identifier_steps=1,
                     attack_steps=30, game_id_steps=1, game_lr=0.01, game_attack_steps=20,
-                    substeps_eval=20 if system == "kundur" else 5, attack_dt_eval=0.02, smarter=False)
+                    substeps_eval=20 if system == "kundur" else 5, attack_dt=adt, attack_dt_eval=adt, smarter=False)
     return dict(K=6, constant_steps=15, id_steps=20, id_starts=2, game_rounds=80, identifier_steps=30,
                 attack_steps=1500, game_id_steps=8, game_lr=0.01, game_attack_steps=500, substeps_eval=10,
                 attack_dt_eval=0.01, smarter=True, families_steps=8)
+
+
+def problem_kw(cfg: dict, eps: float) -> dict:
+    """The :class:`DesignProblem` fields a configuration sets (the optimisers' 2 RK4 substeps, the evaluation
+    accuracy and, where the configuration gives one, the optimisers' attack-window step)."""
+    kw = dict(eps=eps, substeps=2, substeps_eval=cfg["substeps_eval"], attack_dt_eval=cfg["attack_dt_eval"])
+    if "attack_dt" in cfg:
+        kw["attack_dt"] = cfg["attack_dt"]
+    return kw
 
 
 def coupling_mask(P: DesignProblem) -> torch.Tensor:
@@ -407,7 +424,7 @@ def _g(v) -> str:
     return "n/a" if v is None else f"{v:.3g}"
 
 
-QUICK_FRONTIER = (0.5, 1.0, 2.0)       # --quick: budgets as multiples of gamma
+QUICK_FRONTIER = (0.5, 2.0)            # --quick: budgets as multiples of gamma (the full run's ends)
 
 
 def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict, dict]:
@@ -415,7 +432,7 @@ def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict,
 
     Full run: the certified (model-free) damage of ``frontier`` (experiments/_camouflage_certified.py) at the
     budgets of ``cert_config``. --quick (or a configuration without budgets on the grid): the same two-draw secrets
-    per family at three budgets with the class best response (``certified_damage(model_free=False)``, no ascent) in
+    per family at two budgets (the full run's ends) with the class best response (``certified_damage(model_free=False)``, no ascent) in
     place of the model-free bound, which costs seconds per point; not on the grid in --quick (0.7 s of CPU per point
     there). Returns ``(rows per family, what was computed)``.
     """
@@ -426,21 +443,10 @@ def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict,
         return {}, dict(budgets=[], quantity=None)
     from arrl_torch.design.certified import SecretCamouflage, certified_damage
     log("frontier (quick): class best response against gamma per family")
-    mask = coupling_mask(P)
     tg = P.t_grid()
-    m, n = P.m, P.n
-    g = torch.Generator().manual_seed(seed + 11)           # the draws of the full run's frontier
-    C = torch.randn(1, m, n, generator=g, **DT64) * mask
-    kwf = dict(t0=P.t0, T_window=P.T_explore)
-    coef = torch.randn(1, m, n, 7, generator=g, **DT64) * mask[..., None]
-    coef[..., 0] = 0
-    parts = {"constant": None, "fourier": FourierCamouflage(coef, 1.0, tg, **kwf),
-             "piecewise_linear": PiecewiseLinearCamouflage(torch.randn(1, 9, m, n, generator=g, **DT64) * mask, 1.0,
-                                                           tg, **kwf),
-             "mlp": MLPCamouflage(mlp_init(m, n, seed=seed + 11), m, n, 1.0, tg, **kwf)}
+    C, parts = frontier_parts(P, coupling_mask(P), seed)      # the secrets of the full run's frontier
     out = {}
-    for fam, fc in parts.items():
-        tp = None if fc is None else RawTimePart(fc, m, n)
+    for fam, tp in parts.items():
         rows = []
         for k in QUICK_FRONTIER:
             sec = SecretCamouflage(torch.cat([C, -C]) * 2.0, tp, k * P.gamma, tg, exact=True)
@@ -512,7 +518,7 @@ def main(argv=None):
         return sweep_study(args)
     out, log, cfg = prepare_out(args.out), Progress(), config(args.quick, args.system)
     t_total = time.perf_counter()
-    kw = dict(eps=args.eps, substeps=2, substeps_eval=cfg["substeps_eval"], attack_dt_eval=cfg["attack_dt_eval"])
+    kw = problem_kw(cfg, args.eps)
     P = design_problem(args.system, **kw, **({} if args.gamma is None else dict(gamma=args.gamma)))
     log(f"{P.name}: n={P.n}, m={P.m}, gamma={P.gamma:.6g}, eps={P.eps:g}, E_none={P.energy_none:.4g}, "
         f"cond_none={P.cond_none:.4g}")
@@ -558,14 +564,13 @@ def main(argv=None):
 def _default_gamma(system: str, quick: bool, eps: float) -> float:
     """The system's default ISS bound (the paper's), computed once per worker."""
     cfg = config(quick, system)
-    return design_problem(system, eps=eps, substeps=2, substeps_eval=cfg["substeps_eval"],
-                          attack_dt_eval=cfg["attack_dt_eval"]).gamma
+    return design_problem(system, **problem_kw(cfg, eps)).gamma
 
 
 def design_cell(p: dict, seed: int) -> dict:
     """One (system, gamma_scale, draw): all designs, assessed. Returns ``{metric__design: number}``."""
     cfg = config(p["quick"], p["system"])
-    kw = dict(eps=p["eps"], substeps=2, substeps_eval=cfg["substeps_eval"], attack_dt_eval=cfg["attack_dt_eval"])
+    kw = problem_kw(cfg, p["eps"])
     P = design_problem(p["system"], **kw, gamma=_default_gamma(p["system"], p["quick"], p["eps"]) * p["gamma_scale"])
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

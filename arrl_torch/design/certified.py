@@ -45,7 +45,7 @@ from ..signals import Camouflage, NormalizedCamouflage, schatten_norm, smooth_ma
 from .problem import DesignProblem
 from .._checks import broadcast_shapes
 
-__all__ = ["SecretCamouflage", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
+__all__ = ["SecretCamouflage", "SecretGridDraw", "CertifiedDamage", "ModelFreeBound", "model_free_bound", "expected_covert_damage", "certified_damage", "constant_part",
            "sign_secret", "FEASIBLE_RTOL", "RESOLVE_RTOL", "LEARNED_ATTACKERS", "learned_damage", "SUPPORT_GROWTH",
            "support_abscissa", "abscissa_cap", "shrink_support", "sign_secret_family",
            "design_grid_values"]
@@ -133,11 +133,16 @@ class SecretCamouflage(NormalizedCamouflage):
         """``C_i + H(t)`` on a grid, ``(N, T, m, n)``."""
         return self._raw_grid(t_grid)
 
-    def draw(self, i: int) -> "SecretDraw":
+    def draw(self, i: int, *, on_grid: bool = False) -> "SecretDraw":
         """Draw ``i`` alone, ``F_i(t) = s (C_i + H(t))`` with the secret's common scale ``s``: a camouflage
         ``(m, n)`` (``grid_values`` ``(T, m, n)``), what the defender runs once the secret is drawn; its
-        ``sup ||F_i||`` is at most the secret's ``gamma`` (the scale covers every draw)."""
-        return SecretDraw(self, i)
+        ``sup ||F_i||`` is at most the secret's ``gamma`` (the scale covers every draw).
+
+        ``on_grid=True``: a :class:`SecretGridDraw`, which the simulator evaluates on a whole grid of stage times
+        in one call (:func:`arrl_torch.signals.on_grid`) instead of time by time; the same values up to rounding
+        (the grid's contraction over the time basis sums in another order: 1 ulp), at a fraction of the cost on
+        long grids (a 16,000-step exploration: one call instead of 32,001)."""
+        return SecretGridDraw(self, i) if on_grid else SecretDraw(self, i)
 
     def apparent(self) -> Camouflage:
         """The shared time-varying part ``s H(t)`` alone, ``(1, m, n)``: with it the apparent plant ``A~`` gives
@@ -170,6 +175,32 @@ class SecretDraw(Camouflage):
 
     def grid_values(self, t_grid: torch.Tensor) -> torch.Tensor:
         return self.secret.scale * self.secret.raw_grid(t_grid)[self.i]
+
+
+class SecretGridDraw(NormalizedCamouflage):
+    """One draw of a :class:`SecretCamouflage` evaluated on whole grids (:meth:`SecretCamouflage.draw` with
+    ``on_grid=True``): ``F(t) = s (C_i + H(t))`` like :class:`SecretDraw`, a family of
+    :mod:`arrl_torch.signals` (``raw``, ``raw_grid`` and the secret's common scale ``s``), so the simulator asks
+    for all its stage times at once.
+
+    Parameters
+    ----------
+    secret : SecretCamouflage; i : int, ``0 <= i < secret.N``
+
+    ``__call__(t)`` returns ``(m, n)`` and ``grid_values(t_grid)`` ``(T, m, n)``.
+    """
+
+    def __init__(self, secret: SecretCamouflage, i: int):
+        if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < secret.N:
+            raise ParameterError(f"i: expected a draw index in [0, {secret.N}), got {i!r}")
+        self.secret, self.i, self.m, self.n = secret, i, secret.m, secret.n
+        self.gamma, self.exact, self.scale = secret.gamma, secret.exact, secret.scale
+
+    def raw(self, t):
+        return self.secret.raw(t)[self.i]
+
+    def raw_grid(self, t_grid):
+        return self.secret.raw_grid(t_grid)[self.i]
 
 
 def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
