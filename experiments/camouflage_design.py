@@ -424,7 +424,7 @@ def _g(v) -> str:
     return "n/a" if v is None else f"{v:.3g}"
 
 
-QUICK_FRONTIER = (0.5, 2.0)            # --quick: budgets as multiples of gamma (the full run's ends)
+QUICK_FRONTIER = (0.5, 1.0, 2.0)       # --quick: budgets as multiples of gamma
 
 
 def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict, dict]:
@@ -432,7 +432,7 @@ def designer_frontier(P, ccfg: dict, quick: bool, seed: int, log) -> tuple[dict,
 
     Full run: the certified (model-free) damage of ``frontier`` (experiments/_camouflage_certified.py) at the
     budgets of ``cert_config``. --quick (or a configuration without budgets on the grid): the same two-draw secrets
-    per family at two budgets (the full run's ends) with the class best response (``certified_damage(model_free=False)``, no ascent) in
+    per family at three budgets with the class best response (``certified_damage(model_free=False)``, no ascent) in
     place of the model-free bound, which costs seconds per point; not on the grid in --quick (0.7 s of CPU per point
     there). Returns ``(rows per family, what was computed)``.
     """
