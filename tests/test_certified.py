@@ -225,3 +225,35 @@ def test_unstable_alternative_plant_is_unresolved_with_a_reason():
     assert not cert.resolved
     assert cert.unresolved_reason is not None and "eps" in cert.unresolved_reason
     assert "unresolved_reason" in cert.as_dict()
+
+
+def test_grid_draw_values_and_exploration_match_the_draw():
+    """A draw evaluated on whole grids (``draw(i, on_grid=True)``) is ``s (C_i + H(t))`` by hand (the Fourier time
+    part written out with cos/sin), per time exactly as :class:`SecretDraw`, and explores like it up to rounding."""
+    from arrl_torch.design.certified import SecretGridDraw
+    from arrl_torch.signals import on_grid
+    P = _problem(3)
+    sec = _secret(P, 3, n_draws=2)
+    tg = P.t_grid(P.substeps_eval)
+    coef = sec.time_part.fc.coef[0].numpy()                                 # (m, n, 2K+1), a0 = 0
+    K = (coef.shape[-1] - 1) // 2
+    tau = tg.numpy() - P.t0
+    H = np.zeros((tau.shape[0],) + coef.shape[:2])
+    for k in range(1, K + 1):
+        w = np.pi * k / P.T_explore
+        H += np.cos(w * tau)[:, None, None] * coef[..., 2 * k - 1] + np.sin(w * tau)[:, None, None] * coef[..., 2 * k]
+    for i in range(sec.N):
+        grid_draw, draw = sec.draw(i, on_grid=True), sec.draw(i)
+        assert isinstance(grid_draw, SecretGridDraw)
+        by_hand = float(sec.scale) * (sec.C[i].numpy() + H)
+        np.testing.assert_allclose(on_grid(grid_draw, tg, 2).numpy(), by_hand, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(grid_draw.grid_values(tg).numpy(), by_hand, rtol=1e-13, atol=1e-15)
+        for t in tg[::97]:
+            assert torch.equal(grid_draw(t), draw(t))
+        with torch.no_grad():
+            tr_g, _, d_g = P.explore(grid_draw, P.substeps_eval)
+            tr, _, d = P.explore(draw, P.substeps_eval)
+        np.testing.assert_allclose(tr_g.x.numpy(), tr.x.numpy(), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(d_g.Ixx.numpy(), d.Ixx.numpy(), rtol=1e-12, atol=1e-16)
+    with pytest.raises(Exception, match="draw index"):
+        sec.draw(sec.N, on_grid=True)
