@@ -177,24 +177,14 @@ class SecretDraw(Camouflage):
         return self.secret.scale * self.secret.raw_grid(t_grid)[self.i]
 
 
-class SecretGridDraw(NormalizedCamouflage):
+class SecretGridDraw(NormalizedCamouflage, SecretDraw):
     """One draw of a :class:`SecretCamouflage` evaluated on whole grids (:meth:`SecretCamouflage.draw` with
-    ``on_grid=True``): ``F(t) = s (C_i + H(t))`` like :class:`SecretDraw`, a family of
-    :mod:`arrl_torch.signals` (``raw``, ``raw_grid`` and the secret's common scale ``s``), so the simulator asks
-    for all its stage times at once.
+    ``on_grid=True``): the :class:`SecretDraw` ``F(t) = s (C_i + H(t))`` as a family of :mod:`arrl_torch.signals`
+    (``raw``, ``raw_grid`` and the secret's common scale ``s``), so that the simulator asks for all its stage times
+    at once (:func:`arrl_torch.signals.on_grid`)."""
 
-    Parameters
-    ----------
-    secret : SecretCamouflage; i : int, ``0 <= i < secret.N``
-
-    ``__call__(t)`` returns ``(m, n)`` and ``grid_values(t_grid)`` ``(T, m, n)``.
-    """
-
-    def __init__(self, secret: SecretCamouflage, i: int):
-        if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < secret.N:
-            raise ParameterError(f"i: expected a draw index in [0, {secret.N}), got {i!r}")
-        self.secret, self.i, self.m, self.n = secret, i, secret.m, secret.n
-        self.gamma, self.exact, self.scale = secret.gamma, secret.exact, secret.scale
+    scale = property(lambda self: self.secret.scale)
+    exact = property(lambda self: self.secret.exact)
 
     def raw(self, t):
         return self.secret.raw(t)[self.i]
