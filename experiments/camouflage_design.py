@@ -106,10 +106,16 @@ def config(quick: bool, system: str = "consensus") -> dict:
         # 3e-7 relative against 0.01 s), 0.05 s on the grid (fastest closed-loop mode 40.5 rad/s, h lambda = 2 is
         # inside RK4's stability interval; the undefended damage moves by 8e-5 relative against 0.01 s; 0.1 s
         # diverges), instead of 0.02 s: the window's Gramians were most of the certified section's time.
+        # The attack class with one harmonic per input channel (n_harmonics 1: 3 m coefficients, 18 on the consensus
+        # network, 12 on the grid, instead of 7 m): every covert damage is an eigenproblem of that size and the
+        # model-free bound a Riccati equation of n + 3 m states, so the certified section and the frontier cost
+        # a third to a half of what they cost at 3 harmonics (the class stays a Fourier class of >= 3 coefficients,
+        # for which the covert damage's dual is exact).
         adt = 0.05 if system == "kundur" else 0.1
         return dict(K=2, constant_steps=1, id_steps=1, id_starts=1, game_rounds=1, identifier_steps=1,
                     attack_steps=30, game_id_steps=1, game_lr=0.01, game_attack_steps=20,
-                    substeps_eval=20 if system == "kundur" else 5, attack_dt=adt, attack_dt_eval=adt, smarter=False)
+                    substeps_eval=20 if system == "kundur" else 5, attack_dt=adt, attack_dt_eval=adt,
+                    n_harmonics=1, smarter=False)
     return dict(K=6, constant_steps=15, id_steps=20, id_starts=2, game_rounds=80, identifier_steps=30,
                 attack_steps=1500, game_id_steps=8, game_lr=0.01, game_attack_steps=500, substeps_eval=10,
                 attack_dt_eval=0.01, smarter=True, families_steps=8)
@@ -119,8 +125,7 @@ def problem_kw(cfg: dict, eps: float) -> dict:
     """The :class:`DesignProblem` fields a configuration sets (the optimisers' 2 RK4 substeps, the evaluation
     accuracy and, where the configuration gives one, the optimisers' attack-window step)."""
     kw = dict(eps=eps, substeps=2, substeps_eval=cfg["substeps_eval"], attack_dt_eval=cfg["attack_dt_eval"])
-    if "attack_dt" in cfg:
-        kw["attack_dt"] = cfg["attack_dt"]
+    kw.update({k: cfg[k] for k in ("attack_dt", "n_harmonics") if k in cfg})
     return kw
 
 
