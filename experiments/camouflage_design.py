@@ -201,11 +201,13 @@ def design_game(P, cfg, candidates, log):
     scores = {}
     for nm, cc in candidates.items():
         ident = P.identifier()
+        cam = fourier_builder(P)([cc])
         with torch.no_grad():
-            _, rec, data = P.explore(fourier_builder(P)([cc]))
+            explored = P.explore(cam)
+        _, rec, data = explored
         ident.learn(data.without_camouflage_record(), rec, steps=cfg["game_id_steps"])
-        with torch.no_grad():
-            scores[nm] = float(P.metrics(fourier_builder(P)([cc]), attacker="aware", identifier=ident)["damage"].value)
+        with torch.no_grad():          # the same exploration: scored against the identifier it trained
+            scores[nm] = float(P.metrics(cam, attacker="aware", identifier=ident, explored=explored)["damage"].value)
     start = min(scores, key=scores.get)
     log("game start candidates (covert damage): " + ", ".join(f"{k} {v:.4g}" for k, v in scores.items())
         + f"; starting from {start}")

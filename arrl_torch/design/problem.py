@@ -192,20 +192,22 @@ class DesignProblem:
         return G, covert_damage(G.H_D, G.H_r, self.eps)
 
     def metrics(self, cam, *, attacker: Optional[str] = None, identifier: Optional[AwareIdentifier] = None,
-                substeps: Optional[int] = None, attack_dt: Optional[float] = None, K=None) -> dict:
+                substeps: Optional[int] = None, attack_dt: Optional[float] = None, K=None,
+                explored: Optional[tuple] = None) -> dict:
         """Differentiable objectives and constraints of one exploration.
 
         Returns a dict with ``traj``, ``record``, ``data``; ``constraints`` (:class:`Constraints`) and its
         fields ``energy``, ``energy_ratio``, ``cond``, ``cond_ratio``, ``penalty``, ``feasible`` (all ``(*b,)``);
         ``id_ls``, ``model_ls`` and, with ``identifier``, ``id_aware``, ``model_aware``; with ``attacker`` in
         :data:`ATTACKERS` also ``gramians`` and ``damage`` (a :class:`~arrl_torch.attacks.CovertDamage`
-        against that attacker's model, see :meth:`damage`).
+        against that attacker's model, see :meth:`damage`). ``explored``: ``explore(cam, substeps)``'s result
+        when the caller has it already (``cam`` is then not explored again).
         """
         if attacker is not None and attacker not in ATTACKERS:
             raise ParameterError(f"attacker: expected None or one of {ATTACKERS}, got {attacker!r}")
         if attacker == "aware" and identifier is None:
             raise ParameterError("attacker='aware' needs identifier (an AwareIdentifier), got None")
-        traj, rec, data = self.explore(cam, substeps)
+        traj, rec, data = self.explore(cam, substeps) if explored is None else explored
         cons = self.constraints(data)
         out = dict(traj=traj, record=rec, data=data, constraints=cons, **cons.as_dict())
         eav = data.without_camouflage_record()
