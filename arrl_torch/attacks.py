@@ -32,6 +32,7 @@ from typing import Optional, Union
 import torch
 
 from ._checks import ShapeError, as_tensor, check_finite, check_matrix, check_plant
+from ._optim import Adam
 from .errors import AttackConfigError, ParameterError
 from .signals.attack import AttackSignal, FourierAttack, attack_basis
 from .simulate import _is_linear, _lti_rk4_samples, odeint_rk4
@@ -472,7 +473,7 @@ def train_stealthy_attack(H_D: torch.Tensor, H_r: torch.Tensor, eps: float, *, s
     scale = lam[..., -1].abs().clamp_min(1e-300)
     v = (V[..., -1] if init is None else init.detach()).clone().requires_grad_(True)
     mu = (mu0 * scale / eps) if init_mu is None else init_mu.detach().clone()
-    opt = torch.optim.Adam([v], lr=lr)
+    opt = Adam([v], lr=lr)
     best_c = torch.zeros_like(v.detach())
     best_d = torch.full(Hd.shape[:-2], -1.0, dtype=Hd.dtype, device=Hd.device)
     best_r = torch.zeros_like(best_d)

@@ -38,6 +38,7 @@ import torch
 
 from ._checks import (RankConditionError, ShapeError, as_tensor, broadcast_batch, check_finite, check_matrix,
                       check_scalar, check_square)
+from ._optim import Adam
 from .data import IntervalData
 from .errors import ParameterError
 from .simulate import StageRecord
@@ -288,7 +289,7 @@ class AwareIdentifier:
                               (data.dxx, data.Ixx, data.Ixu, data.Ixpsi, data.dx, data.Ix, data.Iu,
                                data.Ipsi)], data.T)
         record = record.detach()
-        opt = torch.optim.Adam(self.parameters(), lr=lr)
+        opt = Adam(self.parameters(), lr=lr)
         hist, best, best_p = [], math.inf, [p.detach().clone() for p in self.parameters()]
         for k in range(steps + 1):
             opt.zero_grad()

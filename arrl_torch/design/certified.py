@@ -38,6 +38,7 @@ from typing import Optional
 
 import torch
 
+from .._optim import Adam
 from ..attacks import CovertDamage, attack_gramians, covert_damage
 from ..errors import InfeasibleDesignError, ParameterError, ShapeError
 from ..linalg import lqr
@@ -467,7 +468,7 @@ def certified_damage(P: DesignProblem, E: torch.Tensor, *, steps: int = 20, lr: 
     ascended = False                                       # some Adam step beat the best candidate guess
     if steps and E.shape[0] > 1:
         g = best_g.clone().requires_grad_(True)
-        opt = torch.optim.Adam([g], lr=lr)
+        opt = Adam([g], lr=lr)
         for _ in range(steps):
             v, _, _ = expected_covert_damage(P, E, g, attack_dt=attack_dt, apparent=At)
             vd = v.detach()

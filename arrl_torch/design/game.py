@@ -8,6 +8,7 @@ from typing import Callable, Optional
 
 import torch
 
+from .._optim import Adam
 from ..attacks import train_stealthy_attack
 from ..identify import AwareIdentifier
 from ..errors import InfeasibleDesignError, ParameterError, ShapeError
@@ -65,7 +66,7 @@ def play_game(problem: DesignProblem, build: Callable[[list], Camouflage], param
     if optimizer not in GAME_OPTIMIZERS:
         raise ParameterError(f"optimizer: expected one of {GAME_OPTIMIZERS}, got {optimizer!r}")
     params = [p.detach().clone().requires_grad_(True) for p in params]
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = Adam(params, lr=lr)
     ident = problem.identifier()
     c_prev = mu_prev = None
     best_val, best_params, rows, scale = None, None, [], None

@@ -7,6 +7,7 @@ from typing import Callable, Optional
 
 import torch
 
+from .._optim import Adam
 from ..identify import AwareIdentifier
 from ..errors import InfeasibleDesignError, ParameterError
 from ..signals import Camouflage
@@ -49,7 +50,7 @@ def optimize(problem: DesignProblem, build: Callable[[list], Camouflage], params
     if objective == "damage_aware" and identifier is None:
         raise ParameterError("objective 'damage_aware' needs identifier (an AwareIdentifier), got None")
     params = [p.detach().clone().requires_grad_(True) for p in params]
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = Adam(params, lr=lr)
     sign = -1.0 if objective == "id_ls" else 1.0
     attacker = None if objective == "id_ls" else objective.split("_")[1]
     best_val, best_params, hist, scale = None, None, [], None
