@@ -5,7 +5,10 @@
 ``--quick`` uses fewer repeats and smaller simulation batches; it still measures n = 40 (learning over the
 data QR) and batch 1024 (throughput), with fewer repeats for the large cases.
 
-Writes ``DIR/results.json``. Every ratio is measured in this process, side by side with its baseline.
+Writes ``DIR/results.json``. Every ratio is measured in this process, side by side with its baseline, and
+interleaved: subject and baseline (and, in the profile, every part) are called in turn, A, B, A, B, ..., and
+each keeps its best time, so that a drift of the machine's speed over the run (up to 2x over minutes on a
+shared machine) slows both sides alike and cancels in the ratio.
 The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
 forming the K-problem and one bare least-squares solve of it (Householder QR, ``Q'r``, a triangular solve),
 with no rank check, error estimate, convergence test or validation (in the batch rows only the solve, so the
@@ -55,6 +58,20 @@ def best_of(fn, repeat):
     return best, out
 
 
+def best_of_each(fns, repeat):
+    """Interleaved timing: ``repeat`` rounds, each calling every function of the dict ``fns`` once in turn
+    (A, B, A, B, ...). Returns ``{name: (smallest wall time (s), last result)}``: a slow stretch of the
+    machine hits every function in the same rounds, so ratios of the best times do not see the drift."""
+    best = {k: float("inf") for k in fns}
+    outs = {k: None for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            outs[k] = fn()
+            best[k] = min(best[k], time.perf_counter() - t)
+    return {k: (best[k], outs[k]) for k in fns}
+
+
 def make_data(n, m, seed, substeps):
     A, B = random_stable_matrices(n, m, seed)
     p = n * (n + 1) // 2
@@ -87,8 +104,10 @@ def bench_iterations(sizes, substeps, repeat):
         t_setup, fac = best_of(lambda: _Factored(data, R, "alg1"), max(1, repeat // 2))
         # A fresh K each call: the factored solver keeps the matrices and their factorisation at the last K,
         # which a repeated call at the same K would reuse (not an iteration).
-        t_fact, _ = best_of(lambda: fac.step(K0.clone(), Q), repeat)
-        t_ref, _ = best_of(lambda: reformed_iteration(data, Q, R, K0), repeat)
+        # Interleaved (factored, re-formed, factored, ...): the machine's drift cancels in the ratio.
+        tm = best_of_each({"fact": lambda: fac.step(K0.clone(), Q),
+                           "ref": lambda: reformed_iteration(data, Q, R, K0)}, repeat)
+        t_fact, t_ref = tm["fact"][0], tm["ref"][0]
         row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, reformed_iteration_s=t_ref,
                    factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact)
         print(f"  n={n:3d} m={m:3d} L={data.L:5d}: factored {t_fact * 1e3:8.3f} ms/it, re-formed "
@@ -102,10 +121,12 @@ def bench_learn_vs_care(substeps, repeat):
     n, m = 16, 4
     A, B, data = make_data(n, m, seed=16, substeps=substeps)
     Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
+    # Interleaved (learn, CARE, learn, ...): the machine's drift cancels in the ratio.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        t_learn, res = best_of(lambda: learn(data, Q, R, algorithm="alg1"), repeat)
-    t_care, _ = best_of(lambda: sla.solve_continuous_are(A, B, np.eye(n), np.eye(m)), repeat * 5)
+        tm = best_of_each({"learn": lambda: learn(data, Q, R, algorithm="alg1"),
+                           "care": lambda: sla.solve_continuous_are(A, B, np.eye(n), np.eye(m))}, 3 * repeat)
+    (t_learn, res), (t_care, _) = tm["learn"], tm["care"]
     print(f"  n=16 m=4: learn (all {res.iterations} iterations, from data) {t_learn * 1e3:.2f} ms, "
           f"scipy CARE {t_care * 1e3:.2f} ms, ratio {t_learn / t_care:.2f}", flush=True)
     return dict(learn_s=t_learn, care_s=t_care, iterations=res.iterations, learn_over_care=t_learn / t_care)
@@ -123,10 +144,12 @@ def bench_learn_vs_qr(sizes, substeps, repeat):
         Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
         D = torch.cat([data.dxx, data.Ixx, data.Ixu.flatten(-2)], -1)
         r = repeat if n <= 16 else max(1, repeat // 5)
-        t_qr, _ = best_of(lambda: torch.linalg.qr(D, mode="r"), r)
+        # Interleaved (QR, learn, QR, ...): the machine's drift cancels in the ratio.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            t_learn, _ = best_of(lambda: learn(data, Q, R, algorithm="alg1"), r)
+            tm = best_of_each({"qr": lambda: torch.linalg.qr(D, mode="r"),
+                               "learn": lambda: learn(data, Q, R, algorithm="alg1")}, r)
+        t_qr, t_learn = tm["qr"][0], tm["learn"][0]
         Lr, d = D.shape
         flops = 2 * Lr * d * d - 2 * d ** 3 / 3
         out[n] = dict(n=n, m=m, L=Lr, d=d, qr_s=t_qr, learn_s=t_learn, learn_over_qr=t_learn / t_qr,
@@ -147,33 +170,40 @@ def _bare_solve(A, r=None):
 
 def profile_learn(n, m, substeps, repeat):
     """Where one learn's time goes at ``(n, m)`` (Algorithm 1): the data QR, the rank/condition check, one
-    iteration, the residual and the first-order error estimate, each timed on its own (best of ``repeat``)."""
+    iteration, the residual and the first-order error estimate, each its best of ``repeat`` rounds that call
+    every part in turn (interleaved, so the parts' ratios do not see the machine's drift)."""
     A, B, data = make_data(n, m, seed=n, substeps=substeps)
     Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
     Q, R, K0 = _validate(data, Q, R, None, "alg1")
     D = torch.cat([data.dxx, data.Ixx, data.Ixu.flatten(-2)], -1)
-    out = {}
-    out["data_qr_s"], _ = best_of(lambda: torch.geqrf(D), repeat)
-    out["factor_s"], fac = best_of(lambda: _Factored(data, R, "alg1"), repeat)
-    # Fresh K each call, so the kept matrices and factorisations at the last K do not hide the cost.
-    out["rank_check_s"], _ = best_of(lambda: fac.rank_check(K0.clone(), Q), repeat)
-    out["iteration_s"], (P, K, _, _) = best_of(lambda: fac.step(K0.clone(), Q), repeat)
-    K1 = K
-    out["residual_s"], _ = best_of(lambda: fac.residual(K0.clone(), Q, K1), repeat)
+    fac = _Factored(data, R, "alg1")
+    P, K1, _, _ = fac.step(K0.clone(), Q)
     g = torch.Generator().manual_seed(0)
     eta = torch.tensor(1e-9, dtype=T)
-    out["error_estimate_s"], _ = best_of(lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g), repeat)
     # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), and
     # with the matrices of the iteration formed at a fresh K: with the data QR, the floor of any learner that
     # factors the data once and forms and solves one such problem per iteration (no rank check, error estimate,
     # convergence or definiteness test, validation).
     A_bot = fac.matrices(K0, Q)[0][..., fac.f:, :]
-    out["kproblem_solve_s"], _ = best_of(lambda: _bare_solve(A_bot), repeat)
-    out["kproblem_form_solve_s"], _ = best_of(lambda: _bare_solve(fac._matrices(K0.clone(), Q)[0][..., fac.f:, :]),
-                                              repeat)
+    # Every part with a fresh K each call (so the kept matrices and factorisations at the last K do not hide the
+    # cost), all interleaved round by round (data QR, factor, rank check, ..., learn, data QR, ...): the
+    # machine's drift hits every part alike and cancels in the ratios of the parts.
+    parts = {
+        "data_qr_s": lambda: torch.geqrf(D),
+        "factor_s": lambda: _Factored(data, R, "alg1"),
+        "rank_check_s": lambda: fac.rank_check(K0.clone(), Q),
+        "iteration_s": lambda: fac.step(K0.clone(), Q),
+        "residual_s": lambda: fac.residual(K0.clone(), Q, K1),
+        "error_estimate_s": lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g),
+        "kproblem_solve_s": lambda: _bare_solve(A_bot),
+        "kproblem_form_solve_s": lambda: _bare_solve(fac._matrices(K0.clone(), Q)[0][..., fac.f:, :]),
+        "learn_s": lambda: learn(data, Q, R, algorithm="alg1"),
+    }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        out["learn_s"], res = best_of(lambda: learn(data, Q, R, algorithm="alg1"), repeat)
+        tm = best_of_each(parts, repeat)
+    out = {k: v[0] for k, v in tm.items()}
+    res = tm["learn_s"][1]
     out["iterations"] = res.iterations
     out["floor_s"] = out["data_qr_s"] + res.iterations * out["kproblem_form_solve_s"]
     print("  " + ", ".join(f"{k[:-2]} {v * 1e3:.2f} ms" if k.endswith("_s") else f"{k} {v}" for k, v in out.items()),
