@@ -174,19 +174,36 @@ class _Factored:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
         batch = RD.shape[:-2]
-        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block.
-        Wr = torch.index_select(RD[..., :, f:f + p].transpose(-1, -2).contiguous(), -2,
-                                _full_index(n, RD.device).reshape(-1))            # (*b, n^2, d): [(e, d'), i]
-        # The iteration matrix is built column-major: its transpose (nm x d, rows (c, d')) is one wide product
+        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block, in two
+        # parts: rows f: (the K-problem, formed every iteration) and rows :f (the back-substitution and the rank
+        # check), each contiguous so that an iteration reads only the part it needs.
+        # Both are kept negated (-W), so that -vec(Q_k)' W (the right-hand side) is one product.
+        fi = _full_index(n, RD.device).reshape(-1)
+        Wt = torch.index_select(RD[..., :f, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()  # (*b, n^2, f)
+        Wb = torch.index_select(RD[..., f:, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()  # (*b, n^2, d-f)
+        # The iteration matrix is built column-major: its transpose (nm x rows, rows (c, d')) is one wide product
         # (R K_k) [c, e] Wm [e, (d', i)] plus a constant, with no transposition of the result.
-        self.Wm = Wr.reshape(*batch, n, n * d)                                   # [e, (d', i)]
-        self.Wr = Wr
+        self.Wt, self.Wb = Wt, Wb
+        self.Wm_t, self.Wm_b = Wt.reshape(*batch, n, n * f), Wb.reshape(*batch, n, n * (d - f))  # -[e, (d', i)]
         RDu = RD[..., :, f + p:].reshape(*batch, d, n, m)
         self.R = R
         # Coefficient of K_{k+1}[c, d'] from int u'RK x: -2 (R U_i')[c, d'].
         # (one product with a permuted copy of the small R_D block; einsum would permute the larger result)
-        self.C_U = -2 * (R.expand(*batch, m, m) @ RDu.permute(*range(len(batch)), -1, -2, -3).reshape(*batch, m, n * d))
+        Re = R.expand(*batch, m, m)
+        perm = (*range(len(batch)), -1, -2, -3)
+        self.C_Ut = -2 * (Re @ RDu[..., :f, :, :].permute(*perm).reshape(*batch, m, n * f))
+        self.C_Ub = -2 * (Re @ RDu[..., f:, :, :].permute(*perm).reshape(*batch, m, n * (d - f)))
+        # Back-substitution: with w the coefficients of the solution on the Ixx, Ixu columns of D, the top rows of
+        # R_D w vanish for R_F theta_F = -R_D[:f, f:] w (docs/theory.md, section 5); with
+        # w = [pairs of X = Q_k - 2 K_k' R K_{k+1}, -2 vec(K_{k+1}' R)] this is theta_F = R_F^-1 T [vec X, vec(K_{k+1}' R)].
+        # Back-substitution (docs/theory.md, section 5): with w the solution's coefficients on the Ixx, Ixu columns
+        # of D, the top rows of R_D w vanish for R_F theta_F = -R_D[:f, f:] w
+        # = r_top + 2 W_top' vec(K_{k+1}' R K_k) + 2 R_D[:f, Ixu] vec(K_{k+1}' R) (W_top's columns of the pairs (a, b)
+        # and (b, a) are equal, so a matrix and its transpose give the same product).
+        self.RDu_t = RD[..., :f, f + p:]                                                   # (*b, f, nm), a view
         self.RF = RD[..., :f, :f]
+        # Column-major copy for the per-iteration triangular solve (LAPACK's layout: no copy per call).
+        self.RFc = self.RF.transpose(-1, -2).contiguous().transpose(-1, -2)
         # Rank of the fixed block: decided lazily (_fixed_rank), or by rank_check's condition estimate of the
         # iteration matrix, which bounds the fixed block's (its columns are a subset).
         self._rank_F = None
@@ -225,7 +242,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k != "_last":
+            if k not in ("_last", "_lastb"):
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -251,51 +268,110 @@ class _Factored:
             self._last = entry
         return entry
 
+    def _full(self):
+        """``(-Wm, -Wr, C_U)`` over all ``d`` rows (assembled once from the two parts, on first use: the rank check of
+        Algorithm 2, a rank-deficient fixed block, :meth:`matrices`)."""
+        full = self.__dict__.get("_full_w")
+        if full is None:
+            n, m, f, d = self.n, self.m, self.f, self.d
+            batch = self.Wt.shape[:-2]
+            Wr = torch.cat([self.Wt, self.Wb], -1)                                          # (*b, n^2, d)
+            C_U = torch.cat([self.C_Ut.reshape(*self.C_Ut.shape[:-1], n, f),
+                             self.C_Ub.reshape(*self.C_Ub.shape[:-1], n, d - f)], -1)
+            full = (Wr.reshape(*batch, n, n * d), Wr, C_U.reshape(*C_U.shape[:-2], n * d))
+            self._full_w = full
+        return full
+
+    @staticmethod
+    def _kcols(RK, C, Wm, m, n, rows, transposed=False):
+        """K-columns ``(*b, rows, nm)`` (column-major view): ``A' = C - 2 (R K_k) W = C + 2 (R K_k) Wm`` with the
+        negated ``Wm = -W``, one fused product-and-add (with ``transposed``, ``A'`` itself, ``(*b, nm, rows)``)."""
+        wb = Wm.shape[:-2]
+        if RK.shape[:-2] in (wb, ()) and C.shape[:-2] == wb:      # (torch.broadcast_shapes is slow)
+            At = torch.baddbmm(C.reshape(-1, m, n * rows), RK.expand(*wb, m, n).reshape(-1, m, n),
+                               Wm.reshape(-1, n, n * rows), alpha=2).reshape(*wb, m, n * rows)
+        else:
+            At = C + 2 * (RK @ Wm)
+        At = At.reshape(*At.shape[:-2], m * n, rows)
+        return At if transposed else At.transpose(-1, -2)
+
     def _matrices(self, K: torch.Tensor, Q: torch.Tensor):
         n, m, d = self.n, self.m, self.d
+        Wm, Wr, C_U = self._full()                                                        # (negated W)
         RK = self.R @ K
-        # Coefficient of K_{k+1}[c, d'] from int x'K_k'RK_{k+1}x: -2 (R K_k X_i)[c, d'], for all rows at once:
-        # A' = C_U - 2 (R K_k) Wm, one fused product-and-add; A is its column-major transposed view.
-        wb = self.Wm.shape[:-2]
-        if RK.shape[:-2] in (wb, ()) and self.C_U.shape[:-2] == wb:      # (torch.broadcast_shapes is slow)
-            At = torch.baddbmm(self.C_U.reshape(-1, m, n * d), RK.expand(*wb, m, n).reshape(-1, m, n),
-                               self.Wm.reshape(-1, n, n * d), alpha=-2).reshape(*wb, m, n * d)
-        else:
-            At = self.C_U - 2 * (RK @ self.Wm)
-        A = At.reshape(*At.shape[:-2], m * n, d).transpose(-1, -2)
+        # Coefficient of K_{k+1}[c, d'] from int x'K_k'RK_{k+1}x: -2 (R K_k X_i)[c, d'], for all rows at once.
+        A = self._kcols(RK, C_U, Wm, m, n, d)
         Qk = Q + K.transpose(-1, -2) @ RK
-        r = -(Qk.reshape(*Qk.shape[:-2], 1, n * n) @ self.Wr).squeeze(-2)
+        r = (Qk.reshape(*Qk.shape[:-2], 1, n * n) @ Wr).squeeze(-2)
         return A, r
+
+    def _bentry(self, K: torch.Tensor, Q: torch.Tensor):
+        """``(key, (K, Q), A_bot, r_bot, store, R K, None, [r_bot, r_top])``: the K-problem alone (rows ``f:``)
+        at ``K_k = K`` and the top rows' right-hand side, kept like :meth:`_entry` (the last one, outside autograd)
+        with the factorisation of ``A_bot`` in ``store``."""
+        key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
+        cache = self.__dict__.get("_lastb")
+        if cache is not None and cache[0] == key:
+            return cache
+        n, m, db = self.n, self.m, self.d - self.f
+        RK = self.R @ K
+        At = self._kcols(RK, self.C_Ub, self.Wm_b, m, n, db, transposed=True)            # (*b, nm, d - f)
+        Qk = torch.addmm(Q, K.transpose(-1, -2), RK) if Q.dim() == 2 and RK.dim() == 2 else \
+            Q + K.transpose(-1, -2) @ RK
+        qf = Qk.reshape(*Qk.shape[:-2], 1, n * n)
+        r_bot = qf @ self.Wb                                                              # -vec(Q_k)' W_bot
+        # [A_bot, r_bot] column-major: its Householder QR gives Q'r_bot in its last column (no separate ormqr).
+        aug = torch.cat([At, r_bot.expand(*At.shape[:-2], 1, db)], -2).transpose(-1, -2)
+        rq = torch.cat([r_bot, qf @ self.Wt], -1).squeeze(-2)                             # [r_bot, r_top]
+        entry = (key, (K, Q), aug[..., :m * n], rq[..., :db], {"aug": aug}, RK, None, rq)
+        if not (torch.is_grad_enabled() and aug.requires_grad):
+            self._lastb = entry
+        return entry
 
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
-        entry = self._entry(K, Q)
-        A, r = entry[2], entry[3]
-        r = r.unsqueeze(-1)
-        A_top, r_top = A[..., :f, :], r[..., :f, :]
-        A_bot, r_bot = A[..., f:, :], r[..., f:, :]
-        if not self.full_rank_F:
-            U0t = self.U0.transpose(-1, -2)
-            A_bot, r_bot = torch.cat([U0t @ A_top, A_bot], -2), torch.cat([U0t @ r_top, r_bot], -2)
-        # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
-        # well-conditioned batch outside autograd; the factorisation is kept with the matrices (_solve_bot).
-        k = self._solve_bot(A_bot, r_bot, entry[4] if self.full_rank_F else None)   # (*b, nm, 1)
-        rest = r_top - A_top @ k
         if self.full_rank_F:
-            theta = torch.linalg.solve_triangular(self.RF, rest, upper=True)
+            # Only the K-problem is formed (rows f: of R_D); theta_F then follows from the solution's coefficients.
+            entry = self._bentry(K, Q)
+            A_bot, r_bot = entry[2], entry[3].unsqueeze(-1)
+            k = self._solve_bot(A_bot, r_bot, entry[4], own_rhs=True)                    # (*b, nm, 1)
+            Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
+            Knt = Kn.transpose(-1, -2)
+            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)         # K_{k+1}' R K_k, K_{k+1}' R
+            r_top = entry[7][..., self.d - f:]
+            Wt = self.Wt.transpose(-1, -2)                                                # -W_top' (f, n^2)
+            if y_x.dim() == 1 and Wt.dim() == 2:
+                rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+            else:
+                rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
+            theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True).squeeze(-1)
+            rel = None
+            if residual:
+                res = (A_bot @ k - r_bot).squeeze(-1)
+                rel = torch.linalg.vector_norm(res, dim=-1) / \
+                    torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         else:
-            theta = self.Finv @ rest
-        rel = None
-        if residual:
-            res = (A_bot @ k - r_bot).squeeze(-1)
-            rel = torch.linalg.vector_norm(res, dim=-1) / \
-                torch.linalg.vector_norm(r.squeeze(-1), dim=-1).clamp_min(1e-300)
-        theta = theta.squeeze(-1)
+            entry = self._entry(K, Q)
+            A, r = entry[2], entry[3]
+            r = r.unsqueeze(-1)
+            A_top, r_top = A[..., :f, :], r[..., :f, :]
+            U0t = self.U0.transpose(-1, -2)
+            A_bot, r_bot = torch.cat([U0t @ A_top, A[..., f:, :]], -2), torch.cat([U0t @ r_top, r[..., f:, :]], -2)
+            # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
+            # well-conditioned batch outside autograd.
+            k = self._solve_bot(A_bot, r_bot, None)                                     # (*b, nm, 1)
+            theta = (self.Finv @ (r_top - A_top @ k)).squeeze(-1)
+            rel = None
+            if residual:
+                res = (A_bot @ k - r_bot).squeeze(-1)
+                rel = torch.linalg.vector_norm(res, dim=-1) / \
+                    torch.linalg.vector_norm(r.squeeze(-1), dim=-1).clamp_min(1e-300)
+            Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
         P = sym_to_full(theta[..., :p], n)
         # Raw Ixpsi column (d', c') carries -2 (B'P)[c', d'].
         BtP = -0.5 * theta[..., p:].reshape(*theta.shape[:-1], n, m).transpose(-1, -2) if self.use_psi else None
-        return P, k.squeeze(-1).reshape(*k.shape[:-2], m, n), BtP, rel
+        return P, Kn, BtP, rel
 
     def _lstsq(self, A: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """Least-squares solution ``(*b, nm, k)`` of ``A x = r``: for a well-conditioned batch of at least
@@ -317,14 +393,17 @@ class _Factored:
                     return x + dx
         return torch.linalg.lstsq(A, r, driver="gels").solution
 
-    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict]) -> torch.Tensor:
+    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict], own_rhs: bool = False) -> torch.Tensor:
         """Least-squares solution ``(*b, nm, k)`` of the K-problem ``A x = r``, ``A : (*b, rows, nm)``.
 
         Outside autograd the factorisation of ``A`` is kept in ``store`` (the cache entry of the matrices at
         this ``K``) and reused for a second right-hand side (the error estimate) or by the first iteration
         after the rank check. Householder QR (``geqrf``, ``ormqr``, a triangular solve: LAPACK's ``gels``
         in three calls) unless the batch qualifies for the normal equations (see :meth:`_lstsq`), which are
-        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``."""
+        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``. When ``store`` holds
+        ``"aug"``, the K-problem with its own right-hand side appended as a last column (``[A, r]``), that matrix
+        is factored instead: its first ``nm`` reflectors are those of ``A``, and for ``own_rhs`` (``r`` is that
+        column) ``Q'r`` is read from the last column of the factor."""
         if store is None or (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
             return self._lstsq(A, r)
         nm = A.shape[-1]
@@ -346,10 +425,12 @@ class _Factored:
                          <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
                     return x
         if "qr" not in store:
-            store["qr"] = torch.geqrf(A)
+            store["qr"] = torch.geqrf(store.get("aug", A))
         hh, tau = store["qr"]
-        c = torch.ormqr(hh, tau, r, left=True, transpose=True)[..., :nm, :]
-        return torch.linalg.solve_triangular(hh[..., :nm, :], c, upper=True)
+        if own_rhs and "aug" in store:
+            return torch.linalg.solve_triangular(hh[..., :nm, :nm], hh[..., :nm, nm:], upper=True)
+        c = torch.ormqr(hh[..., :nm], tau[..., :nm], r, left=True, transpose=True)[..., :nm, :]
+        return torch.linalg.solve_triangular(hh[..., :nm, :nm], c, upper=True)
 
     def data_rank(self) -> int:
         """Rank of the paper's data condition matrix ``[Ixx Ixu]`` (minimum over the batch)."""
@@ -358,12 +439,15 @@ class _Factored:
 
     def residual(self, K: torch.Tensor, Q: torch.Tensor, K_next: torch.Tensor) -> torch.Tensor:
         """Relative least-squares residual ``(*b,)`` of the iteration at ``K_k = K`` solved by ``K_next``."""
+        if self.full_rank_F:
+            entry = self._bentry(K, Q)
+            res = (entry[2] @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - entry[3]
+            return torch.linalg.vector_norm(res, dim=-1) / torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         A, r = self.matrices(K, Q)
         A_bot, r_bot = A[..., self.f:, :], r[..., self.f:]
-        if not self.full_rank_F:
-            U0t = self.U0.transpose(-1, -2)
-            A_bot = torch.cat([U0t @ A[..., :self.f, :], A_bot], -2)
-            r_bot = torch.cat([(U0t @ r[..., :self.f, None]).squeeze(-1), r_bot], -1)
+        U0t = self.U0.transpose(-1, -2)
+        A_bot = torch.cat([U0t @ A[..., :self.f, :], A_bot], -2)
+        r_bot = torch.cat([(U0t @ r[..., :self.f, None]).squeeze(-1), r_bot], -1)
         res = (A_bot @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - r_bot
         return torch.linalg.vector_norm(res, dim=-1) / torch.linalg.vector_norm(r, dim=-1).clamp_min(1e-300)
 
@@ -371,22 +455,25 @@ class _Factored:
         """Rank, column count and condition number of the iteration matrix at ``K0`` (``P``, ``K`` columns,
         camouflage columns projected out)."""
         p, f = self.p, self.f
-        entry = self._entry(K0.detach(), Q.detach())
-        A = entry[2].detach()
         RD = self.RD.detach()
         if not self.use_psi:
             # G = [R_D[:, :p], A] has zeros below row p in its first p columns (R_D is upper triangular), so its
             # triangular factor is [[R_D[:p, :p], A[:p]], [0, qr(A[p:])]]: only the (d - p) x nm block is
             # factored (d - p = p + nm >= nm rows). A[p:] is the first iteration's K-problem (f = p): its
             # Householder factor is kept for it (used only when the fixed block is regular).
-            hh2, tau2 = torch.geqrf(A[..., p:, :])
-            if not A.requires_grad:
+            entry = self._bentry(K0.detach(), Q.detach())
+            A_bot = entry[2].detach()
+            hh2, tau2 = torch.geqrf(entry[4]["aug"].detach())
+            if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
-            R2 = torch.where(_upper_mask(A.shape[-1], hh2.device), hh2[..., :A.shape[-1], :], 0.0)
-            top = torch.cat([RD[..., :p, :p], A[..., :p, :]], -1)
+            nm = A_bot.shape[-1]
+            R2 = torch.where(_upper_mask(nm, hh2.device), hh2[..., :nm, :nm], 0.0)
+            A_top = self._kcols(entry[5].detach(), self.C_Ut.detach(), self.Wm_t.detach(), self.m, self.n, p)
+            top = torch.cat([RD[..., :p, :p], A_top], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
         else:
+            A = self._entry(K0.detach(), Q.detach())[2].detach()
             G = torch.cat([RD[..., :, :p], A], -1)
             Uz, sz, _ = torch.linalg.svd(RD[..., :, p:f], full_matrices=False)
             Uz = Uz * (sz > self.rank_rtol * sz[..., :1]).to(sz.dtype).unsqueeze(-2)
@@ -436,8 +523,8 @@ class _Factored:
         hh = hh.detach().expand(*shape, *hh.shape[-2:])
         tau = tau.detach().expand(*shape, tau.shape[-1])
         g = torch.ormqr(hh, tau, e.unsqueeze(-1), left=True, transpose=True)[..., :self.d, :]   # Q_D' e
-        entry = self._entry(K_prev, Q)
-        dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
+        entry = self._bentry(K_prev, Q)
+        dk = self._solve_bot(entry[2], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
@@ -478,7 +565,8 @@ def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
     # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
     scale = Rt.abs().amax((-2, -1), keepdim=True)
     Rt = Rt / torch.where(scale > 0, scale, torch.ones_like(scale))
-    Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt)
+    Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt) \
+        if bool(singular.any()) else Rt
     Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
     for i in range(iters):
         x = (x @ Rh) @ Rt
