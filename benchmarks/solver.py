@@ -8,9 +8,11 @@ data QR) and batch 1024 (throughput), with fewer repeats for the large cases.
 Writes ``DIR/results.json``. Every ratio is measured in this process, side by side with its baseline, and
 interleaved: subject and baseline (and, in the profile, every part) are called in turn, A, B, A, B, ..., and
 each keeps its best time, so that a drift of the machine's speed over the run (up to 2x over minutes on a
-shared machine) slows both sides alike and cancels in the ratio.
+shared machine) slows both sides alike and cancels in the ratio; the n <= 16 cases take the best of 3 x the
+repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best.
 The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
-forming the K-problem and one bare least-squares solve of it (Householder QR, ``Q'r``, a triangular solve),
+forming the K-problem with its right-hand side appended and one bare least-squares solve of it (one Householder
+QR of ``[A, r]``, whose last column is ``Q'r``, and a triangular solve),
 with no rank check, error estimate, convergence test or validation (in the batch rows only the solve, so the
 batch floor is lower still). Iterations are always timed at a fresh ``K`` (the solver keeps the matrices and
 their factorisation at the last ``K``, which a repeated call at the same ``K`` would reuse).
@@ -106,7 +108,7 @@ def bench_iterations(sizes, substeps, repeat):
         # which a repeated call at the same K would reuse (not an iteration).
         # Interleaved (factored, re-formed, factored, ...): the machine's drift cancels in the ratio.
         tm = best_of_each({"fact": lambda: fac.step(K0.clone(), Q),
-                           "ref": lambda: reformed_iteration(data, Q, R, K0)}, repeat)
+                           "ref": lambda: reformed_iteration(data, Q, R, K0)}, 3 * repeat if n <= 16 else repeat)
         t_fact, t_ref = tm["fact"][0], tm["ref"][0]
         row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, reformed_iteration_s=t_ref,
                    factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact)
@@ -143,7 +145,7 @@ def bench_learn_vs_qr(sizes, substeps, repeat):
         A, B, data = make_data(n, m, seed=n, substeps=substeps)
         Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
         D = torch.cat([data.dxx, data.Ixx, data.Ixu.flatten(-2)], -1)
-        r = repeat if n <= 16 else max(1, repeat // 5)
+        r = 3 * repeat if n <= 16 else max(1, repeat // 5)
         # Interleaved (QR, learn, QR, ...): the machine's drift cancels in the ratio.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -168,6 +170,13 @@ def _bare_solve(A, r=None):
     return torch.linalg.solve_triangular(hh[..., :A.shape[-1], :], c, upper=True)
 
 
+def _bare_solve_aug(aug, nm):
+    """Least squares of the K-problem ``[A, r]`` (*b, rows, nm + 1) by one geqrf (``Q'r`` is its last column) and a
+    triangular solve: the solver's own form of the K-problem solve."""
+    hh, _ = torch.geqrf(aug)
+    return torch.linalg.solve_triangular(hh[..., :nm, :nm], hh[..., :nm, nm:], upper=True)
+
+
 def profile_learn(n, m, substeps, repeat):
     """Where one learn's time goes at ``(n, m)`` (Algorithm 1): the data QR, the rank/condition check, one
     iteration, the residual and the first-order error estimate, each its best of ``repeat`` rounds that call
@@ -181,9 +190,10 @@ def profile_learn(n, m, substeps, repeat):
     g = torch.Generator().manual_seed(0)
     eta = torch.tensor(1e-9, dtype=T)
     # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), and
-    # with the matrices of the iteration formed at a fresh K: with the data QR, the floor of any learner that
-    # factors the data once and forms and solves one such problem per iteration (no rank check, error estimate,
-    # convergence or definiteness test, validation).
+    # the K-problem formed at a fresh K with its right-hand side appended ([A_bot, r_bot], (d - f) x (nm + 1)) and
+    # solved by one Householder QR and a triangular solve: with the data QR, the floor of any learner that
+    # factors the data once and forms and solves one such problem per iteration (no back-substitution for P, rank
+    # check, error estimate, convergence or definiteness test, validation).
     A_bot = fac.matrices(K0, Q)[0][..., fac.f:, :]
     # Every part with a fresh K each call (so the kept matrices and factorisations at the last K do not hide the
     # cost), all interleaved round by round (data QR, factor, rank check, ..., learn, data QR, ...): the
@@ -196,12 +206,12 @@ def profile_learn(n, m, substeps, repeat):
         "residual_s": lambda: fac.residual(K0.clone(), Q, K1),
         "error_estimate_s": lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g),
         "kproblem_solve_s": lambda: _bare_solve(A_bot),
-        "kproblem_form_solve_s": lambda: _bare_solve(fac._matrices(K0.clone(), Q)[0][..., fac.f:, :]),
+        "kproblem_form_solve_s": lambda: _bare_solve_aug(fac._bentry(K0.clone(), Q)[4]["aug"], n * m),
         "learn_s": lambda: learn(data, Q, R, algorithm="alg1"),
     }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tm = best_of_each(parts, repeat)
+        tm = best_of_each(parts, 3 * repeat)
     out = {k: v[0] for k, v in tm.items()}
     res = tm["learn_s"][1]
     out["iterations"] = res.iterations
