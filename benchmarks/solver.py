@@ -9,7 +9,9 @@ Writes ``DIR/results.json``. Every ratio is measured in this process, side by si
 interleaved: subject and baseline (and, in the profile, every part) are called in turn, A, B, A, B, ..., and
 each keeps its best time, so that a drift of the machine's speed over the run (up to 2x over minutes on a
 shared machine) slows both sides alike and cancels in the ratio; the n <= 16 cases take the best of 3 x the
-repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best.
+repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best. Single-threaded (the
+default) these comparisons are timed in the process's CPU time, so that a call descheduled midway on a loaded
+machine (the longer side more often) does not bias the ratio; with ``--threads`` > 1, in wall time.
 The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
 forming the K-problem with its right-hand side appended and one bare least-squares solve of it (one Householder
 QR of ``[A, r]``, whose last column is ``Q'r``, and a triangular solve),
@@ -62,15 +64,20 @@ def best_of(fn, repeat):
 
 def best_of_each(fns, repeat):
     """Interleaved timing: ``repeat`` rounds, each calling every function of the dict ``fns`` once in turn
-    (A, B, A, B, ...). Returns ``{name: (smallest wall time (s), last result)}``: a slow stretch of the
-    machine hits every function in the same rounds, so ratios of the best times do not see the drift."""
+    (A, B, A, B, ...). Returns ``{name: (smallest time (s), last result)}``: a slow stretch of the machine hits
+    every function in the same rounds, so ratios of the best times do not see the drift. Timed in CPU time of
+    the process when single-threaded (the default), else wall time."""
+    # Single-threaded, the process's CPU time is the time of the work itself: on a loaded machine a call that is
+    # descheduled midway (a 7 ms learn usually is, at a load of 4 on 2 cores) does not count the wait. With a
+    # thread pool, CPU time would add the threads up, so wall time.
+    clock = time.process_time if torch.get_num_threads() == 1 else time.perf_counter
     best = {k: float("inf") for k in fns}
     outs = {k: None for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
-            t = time.perf_counter()
+            t = clock()
             outs[k] = fn()
-            best[k] = min(best[k], time.perf_counter() - t)
+            best[k] = min(best[k], clock() - t)
     return {k: (best[k], outs[k]) for k in fns}
 
 
