@@ -174,13 +174,13 @@ class _Factored:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
         batch = RD.shape[:-2]
-        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block, in two
-        # parts: rows f: (the K-problem, formed every iteration) and rows :f (the back-substitution and the rank
-        # check), each contiguous so that an iteration reads only the part it needs.
-        # Both are kept negated (-W), so that -vec(Q_k)' W (the right-hand side) is one product.
+        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block, in
+        # two parts: rows f: (the K-problem, formed every iteration) and rows :f (the back-substitution and the
+        # rank check), each contiguous so that an iteration reads only the part it needs. Both are kept negated
+        # (-W), so that the right-hand side -vec(Q_k)' W is one product.
         fi = _full_index(n, RD.device).reshape(-1)
-        Wt = torch.index_select(RD[..., :f, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()  # (*b, n^2, f)
-        Wb = torch.index_select(RD[..., f:, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()  # (*b, n^2, d-f)
+        Wt = torch.index_select(RD[..., :f, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()   # (n^2, f)
+        Wb = torch.index_select(RD[..., f:, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()   # (n^2, d-f)
         # The iteration matrix is built column-major: its transpose (nm x rows, rows (c, d')) is one wide product
         # (R K_k) [c, e] Wm [e, (d', i)] plus a constant, with no transposition of the result.
         self.Wt, self.Wb = Wt, Wb
@@ -193,13 +193,10 @@ class _Factored:
         perm = (*range(len(batch)), -1, -2, -3)
         self.C_Ut = -2 * (Re @ RDu[..., :f, :, :].permute(*perm).reshape(*batch, m, n * f))
         self.C_Ub = -2 * (Re @ RDu[..., f:, :, :].permute(*perm).reshape(*batch, m, n * (d - f)))
-        # Back-substitution: with w the coefficients of the solution on the Ixx, Ixu columns of D, the top rows of
-        # R_D w vanish for R_F theta_F = -R_D[:f, f:] w (docs/theory.md, section 5); with
-        # w = [pairs of X = Q_k - 2 K_k' R K_{k+1}, -2 vec(K_{k+1}' R)] this is theta_F = R_F^-1 T [vec X, vec(K_{k+1}' R)].
         # Back-substitution (docs/theory.md, section 5): with w the solution's coefficients on the Ixx, Ixu columns
         # of D, the top rows of R_D w vanish for R_F theta_F = -R_D[:f, f:] w
-        # = r_top + 2 W_top' vec(K_{k+1}' R K_k) + 2 R_D[:f, Ixu] vec(K_{k+1}' R) (W_top's columns of the pairs (a, b)
-        # and (b, a) are equal, so a matrix and its transpose give the same product).
+        # = r_top + 2 W_top' vec(K_{k+1}' R K_k) + 2 R_D[:f, Ixu] vec(K_{k+1}' R) (W_top's columns of the pairs
+        # (a, b) and (b, a) are equal, so a matrix and its transpose give the same product).
         self.RDu_t = RD[..., :f, f + p:]                                                   # (*b, f, nm), a view
         self.RF = RD[..., :f, :f]
         # Column-major copy for the per-iteration triangular solve (LAPACK's layout: no copy per call).
@@ -242,7 +239,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k not in ("_last", "_lastb"):
+            if k not in ("_last", "_lastb", "_full_w"):      # (caches: rebuilt from the detached parts)
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -269,8 +266,8 @@ class _Factored:
         return entry
 
     def _full(self):
-        """``(-Wm, -Wr, C_U)`` over all ``d`` rows (assembled once from the two parts, on first use: the rank check of
-        Algorithm 2, a rank-deficient fixed block, :meth:`matrices`)."""
+        """``(-Wm, -Wr, C_U)`` over all ``d`` rows (assembled once from the two parts, on first use: the rank check
+        of Algorithm 2, a rank-deficient fixed block, :meth:`matrices`)."""
         full = self.__dict__.get("_full_w")
         if full is None:
             n, m, f, d = self.n, self.m, self.f, self.d
@@ -338,7 +335,7 @@ class _Factored:
             k = self._solve_bot(A_bot, r_bot, entry[4], own_rhs=True)                    # (*b, nm, 1)
             Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
             Knt = Kn.transpose(-1, -2)
-            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)         # K_{k+1}' R K_k, K_{k+1}' R
+            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)     # K_{k+1}' R K_k, K_{k+1}' R
             r_top = entry[7][..., self.d - f:]
             Wt = self.Wt.transpose(-1, -2)                                                # -W_top' (f, n^2)
             if y_x.dim() == 1 and Wt.dim() == 2:
@@ -393,7 +390,8 @@ class _Factored:
                     return x + dx
         return torch.linalg.lstsq(A, r, driver="gels").solution
 
-    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict], own_rhs: bool = False) -> torch.Tensor:
+    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict],
+                   own_rhs: bool = False) -> torch.Tensor:
         """Least-squares solution ``(*b, nm, k)`` of the K-problem ``A x = r``, ``A : (*b, rows, nm)``.
 
         Outside autograd the factorisation of ``A`` is kept in ``store`` (the cache entry of the matrices at
@@ -442,7 +440,8 @@ class _Factored:
         if self.full_rank_F:
             entry = self._bentry(K, Q)
             res = (entry[2] @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - entry[3]
-            return torch.linalg.vector_norm(res, dim=-1) / torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
+            return torch.linalg.vector_norm(res, dim=-1) / \
+                torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         A, r = self.matrices(K, Q)
         A_bot, r_bot = A[..., self.f:, :], r[..., self.f:]
         U0t = self.U0.transpose(-1, -2)
