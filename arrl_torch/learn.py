@@ -239,7 +239,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k not in ("_last", "_lastb", "_full_w"):      # (caches: rebuilt from the detached parts)
+            if k not in ("_last", "_lastb", "_full_w", "_flat"):      # (caches: rebuilt from the detached parts)
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -255,9 +255,9 @@ class _Factored:
         # The last iteration, the residual and the error estimate all use the matrices at the same K: the
         # last pair is kept (outside autograd only; keyed by the storage, layout and version of K and Q, which the
         # cache keeps alive, so a detached view of the same K hits).
-        key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
+        key = _cache_key(K, Q)
         cache = self.__dict__.get("_last")
-        if cache is not None and cache[0] == key:
+        if cache is not None and key is not None and cache[0] == key:
             return cache
         A, r = self._matrices(K, Q)
         entry = (key, (K, Q), A, r, {})
@@ -306,10 +306,15 @@ class _Factored:
         """``(key, (K, Q), A_bot, r_bot, store, R K, None, [r_bot, r_top])``: the K-problem alone (rows ``f:``)
         at ``K_k = K`` and the top rows' right-hand side, kept like :meth:`_entry` (the last one, outside autograd)
         with the factorisation of ``A_bot`` in ``store``."""
-        key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
+        key = _cache_key(K, Q)
         cache = self.__dict__.get("_lastb")
-        if cache is not None and cache[0] == key:
+        if cache is not None and key is not None and cache[0] == key:
             return cache
+        if K.dim() == 2 and Q.dim() == 2 and self.RD.dim() == 2 and not (
+                K.requires_grad or Q.requires_grad or self.RD.requires_grad or self.R.requires_grad):
+            entry = self._bentry_flat(K, Q, key)
+            self._lastb = entry
+            return entry
         n, m, db = self.n, self.m, self.d - self.f
         RK = self.R @ K
         At = self._kcols(RK, self.C_Ub, self.Wm_b, m, n, db, transposed=True)            # (*b, nm, d - f)
@@ -325,9 +330,63 @@ class _Factored:
             self._lastb = entry
         return entry
 
+    def _flat_parts(self):
+        """Constants of the unbatched no-grad path (:meth:`_bentry_flat`, :meth:`_step_flat`), built once on first
+        use from ``R_D`` and ``R``: ``Wcat = -[W_bot | W_top]`` ``(n^2, d)``, so that one product gives the
+        right-hand side ``[r_bot, r_top]``; ``-W_top'`` as a view of it; ``G2 = 2 R_D[:f, Ixu] (I (x) R')``
+        ``(f, nm)``, which takes the term ``2 R_D[:f, Ixu] vec(K_{k+1}' R)`` of the back-substitution to
+        ``G2 vec(K_{k+1})`` (``R`` is fixed); the gather of ``P`` from ``theta`` as an ``(n, n)`` index."""
+        parts = self.__dict__.get("_flat")
+        if parts is None:
+            n, m, f, d = self.n, self.m, self.f, self.d
+            db = d - f
+            Wcat = torch.cat([self.Wb, self.Wt], -1)                                    # (n^2, d), negated
+            G2 = (self.RDu_t.reshape(f, n, m) @ self.R.transpose(-1, -2)).transpose(-1, -2).reshape(f, m * n)
+            parts = (Wcat, Wcat[:, db:].transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
+            self._flat = parts
+        return parts
+
+    def _bentry_flat(self, K: torch.Tensor, Q: torch.Tensor, key):
+        """:meth:`_bentry` for one unbatched problem outside autograd: ``[A_bot', r_bot, r_top]`` written into one
+        buffer (``A_bot'`` row-major, so ``[A_bot, r_bot]`` is its column-major transposed view), no cat."""
+        n, m, f, d = self.n, self.m, self.f, self.d
+        nm, db = n * m, d - f
+        Wcat = self._flat_parts()[0]
+        buf = torch.empty(nm * db + d, dtype=self.RD.dtype, device=self.RD.device)
+        RK = torch.mm(self.R, K)
+        torch.addmm(self.C_Ub, RK, self.Wm_b, alpha=2, out=buf.as_strided((m, n * db), (n * db, 1)))  # A_bot'
+        Qk = torch.addmm(Q, K.transpose(-1, -2), RK)
+        torch.mm(Qk.view(1, n * n), Wcat, out=buf.as_strided((1, d), (d, 1), nm * db))   # [r_bot, r_top]
+        aug = buf.as_strided((db, nm + 1), (1, db))                                       # [A_bot, r_bot]
+        return (key, (K, Q), buf.as_strided((db, nm), (1, db)), buf.as_strided((db,), (1,), nm * db),
+                {"aug": aug}, RK, None, buf.as_strided((d,), (1,), nm * db))
+
+    def _step_flat(self, K: torch.Tensor, Q: torch.Tensor):
+        """:meth:`step` for one unbatched problem outside autograd (same operations as the general path, fewer
+        calls: the constants of :meth:`_flat_parts`, one buffer for the K-problem)."""
+        n, m, f, d = self.n, self.m, self.f, self.d
+        nm = n * m
+        _, WtT, G2, fi = self._flat_parts()
+        entry = self._bentry(K, Q)
+        store = entry[4]
+        if "qr" not in store:
+            store["qr"] = torch.geqrf(store["aug"])
+        hh = store["qr"][0]
+        k = torch.linalg.solve_triangular(hh[:nm, :nm], hh[:nm, nm:], upper=True).view(nm)
+        Kn = k.view(m, n)
+        y_x = torch.mm(Kn.transpose(-1, -2), entry[5]).view(n * n)                       # vec(K_{k+1}' R K_k)
+        rhs = torch.addmv(torch.addmv(entry[7][d - f:], WtT, y_x, alpha=-2), G2, k)
+        theta = torch.linalg.solve_triangular(self.RFc, rhs.view(f, 1), upper=True)
+        P = torch.take(theta, fi)
+        BtP = -0.5 * theta.view(f)[self.p:].reshape(n, m).transpose(-1, -2) if self.use_psi else None
+        return P, Kn, BtP, None
+
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
+        if not residual and K.dim() == 2 and Q.dim() == 2 and self.RD.dim() == 2 and self.full_rank_F and not (
+                K.requires_grad or Q.requires_grad or self.RD.requires_grad or self.R.requires_grad):
+            return self._step_flat(K, Q)
         if self.full_rank_F:
             # Only the K-problem is formed (rows f: of R_D); theta_F then follows from the solution's coefficients.
             entry = self._bentry(K, Q)
@@ -531,6 +590,20 @@ _MASKS: dict = {}
 _GATHER: dict = {}
 
 
+def _nograd(z: torch.Tensor) -> torch.Tensor:
+    """``z.detach()``, or ``z`` itself when it does not require grad (one call less)."""
+    return z.detach() if z.requires_grad else z
+
+
+def _cache_key(K: torch.Tensor, Q: torch.Tensor):
+    """Key of the per-``K`` cache entries: storage, layout and version counter of ``K`` and ``Q``; ``None``
+    (never a hit) when either is an inference tensor (made under ``torch.inference_mode``), which has no version
+    counter, so an in-place change of it could not be detected."""
+    if K.is_inference() or Q.is_inference():
+        return None
+    return (K.data_ptr(), K.shape, K.stride(), K._version, Q.data_ptr(), Q.shape, Q.stride(), Q._version)
+
+
 def _sym_gather(n: int, device, dtype):
     """Flat indices ``a n + b`` of the symmetric pairs and the weights ``1/2`` (diagonal) or ``1`` (cached)."""
     key = (n, str(device), dtype)
@@ -548,35 +621,51 @@ def _upper_mask(d: int, device) -> torch.Tensor:
     return _MASKS[key]
 
 
+_START: dict = {}
+
+
+def _cond_start(shape, q: int, dtype, device) -> torch.Tensor:
+    """The fixed random start ``(*shape, q, 1)`` of :func:`_cond_estimate` (seed 2024; cached, never written to)."""
+    key = (tuple(shape), q, dtype, str(device))
+    if key not in _START:
+        g = torch.Generator(device=device).manual_seed(2024)
+        _START[key] = torch.randn(*shape, q, 1, generator=g, dtype=dtype, device=device)
+        if len(_START) > 64:
+            _START.pop(next(iter(_START)))
+    return _START[key]
+
+
 def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
-    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the
-    default 8 steps within 3e-4 of the exact value on the iteration matrices of the benchmark and the consensus
-    network, 1e-6 with 12); ``inf`` for a zero on the diagonal."""
+    and inverse power iteration (two triangular solves, as one ``cholesky_solve`` with ``Rt`` as the factor of
+    ``Rt'Rt``): a lower bound, usually within a factor of two (with the default 8 steps within 3e-4 of the exact
+    value on the iteration matrices of the benchmark and the consensus network, 1e-6 with 12); ``inf`` for a zero
+    on the diagonal."""
     q = Rt.shape[-1]
-    g = torch.Generator(device=Rt.device).manual_seed(2024)
-    x = torch.randn(*Rt.shape[:-2], q, 1, generator=g, dtype=Rt.dtype, device=Rt.device)
+    x = _cond_start(Rt.shape[:-2], q, Rt.dtype, Rt.device)
     y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
     # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: the iterates are normalised only
     # every third step (the directions are those of the step-by-step normalised iteration). An overflow
     # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
+    # (x never shrinks, sigma_max >= 1, and y grows, sigma_min <= 1: their norms are never zero.)
     scale = Rt.abs().amax((-2, -1), keepdim=True)
-    Rt = Rt / torch.where(scale > 0, scale, torch.ones_like(scale))
+    Rt = Rt / scale.masked_fill(scale == 0, 1.0)
     Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt) \
         if bool(singular.any()) else Rt
-    Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
+    Rh = Rt.transpose(-1, -2)
     for i in range(iters):
         x = (x @ Rh) @ Rt
-        y = torch.linalg.solve_triangular(Rs, torch.linalg.solve_triangular(Rsh, y, upper=False), upper=True)
+        y = torch.cholesky_solve(y, Rs, upper=True)                      # Rs^-1 Rs^-T y
         if i % 3 == 2 or i == iters - 1:
-            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
-            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
+            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True)
     smax = torch.linalg.vector_norm(x @ Rh, dim=(-2, -1))
-    smin = 1.0 / torch.linalg.vector_norm(torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
-    cond = smax / smin
-    return torch.where(torch.isfinite(cond) & ~singular, cond, torch.full_like(cond, float("inf")))
+    # 1 / sigma_min = || Rs^-T y ||
+    cond = smax * torch.linalg.vector_norm(
+        torch.linalg.solve_triangular(Rs.transpose(-1, -2), y, upper=False), dim=(-2, -1))
+    return torch.where(torch.isfinite(cond) & ~singular, cond, math.inf)
 
 
 def _validate(data: IntervalData, Q, R, K0, algorithm):
@@ -597,6 +686,53 @@ def _validate(data: IntervalData, Q, R, K0, algorithm):
         K0 = torch.zeros(m, n, dtype=dtype, device=device)
     K0 = as_matrix(K0, "K0", m, n, dtype=dtype, device=device)
     return Q, R, K0
+
+
+def _validate_fast(data, Q, R, K0, algorithm):
+    """:func:`_validate` for unbatched weights in a few calls: every finiteness test as one sum of sums (a NaN or
+    infinite entry makes it non-finite), the symmetry and definiteness tests of ``Q`` and ``R`` (the same
+    quantities as :func:`~arrl_torch._checks.check_symmetric` and ``check_definite``) read in one synchronisation.
+    Returns ``(Q, R, K0, smallest eigenvalue of Q)`` when every check passes, ``None`` otherwise (or for batched
+    weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order."""
+    from ._checks import DEFINITENESS_RTOL, SYMMETRY_RTOL, _DATA_CORE, check_scalar
+    if algorithm not in ALGORITHMS or not isinstance(data, IntervalData):
+        return None
+    if algorithm == "alg2" and data.Ixpsi is None:
+        return None
+    try:
+        if getattr(data, "T", None) is not None:
+            check_scalar(data.T, "data.T", positive=True)
+        n, m = data.n, data.m
+        dtype, device = data.Ixx.dtype, data.Ixx.device
+        Q = as_tensor(Q, "Q", dtype=dtype, device=device)
+        R = as_tensor(R, "R", dtype=dtype, device=device)
+        if Q.shape != (n, n) or R.shape != (m, m):
+            return None
+        K0 = torch.zeros(m, n, dtype=dtype, device=device) if K0 is None else \
+            as_tensor(K0, "K0", dtype=dtype, device=device)
+        if K0.dim() < 2 or K0.shape[-2:] != (m, n):
+            return None
+        zs = [getattr(data, f, None) for f in _DATA_CORE] + [Q, R, K0]
+        total = torch.stack([z.detach().sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
+        if not math.isfinite(float(total)):
+            return None
+        Qd, Rd = Q.detach(), R.detach()
+        eQ, eR = torch.linalg.eigvalsh(Qd), torch.linalg.eigvalsh(Rd)
+        dims = (-2, -1)
+        vals = torch.stack([torch.linalg.vector_norm(Qd - Qd.transpose(-1, -2), dim=dims),
+                            torch.linalg.vector_norm(Qd, dim=dims),
+                            torch.linalg.vector_norm(Rd - Rd.transpose(-1, -2), dim=dims),
+                            torch.linalg.vector_norm(Rd, dim=dims), eQ[0], eQ[-1], eR[0], eR[-1]]).tolist()
+    except (TypeError, ValueError, RuntimeError, ParameterError):
+        return None
+    aq, sq, ar, sr, q_lo, q_hi, r_lo, r_hi = vals
+    if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
+        return None
+    tol_q = DEFINITENESS_RTOL * max(max(abs(q_lo), abs(q_hi)), 1e-300)
+    tol_r = DEFINITENESS_RTOL * max(max(abs(r_lo), abs(r_hi)), 1e-300)
+    if q_lo < -tol_q * 1e3 or not (r_lo > tol_r):
+        return None
+    return Q, R, K0, q_lo
 
 
 def _indices(mask: torch.Tensor) -> list:
@@ -776,7 +912,12 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     StabilityError
         ``K0`` (or an iterate) does not stabilise the plant, detected from the data.
     """
-    Q, R, K0 = _validate(data, Q, R, K0, algorithm)
+    fast = _validate_fast(data, Q, R, K0, algorithm)
+    if fast is None:
+        Q, R, K0 = _validate(data, Q, R, K0, algorithm)
+        q_min = None
+    else:
+        Q, R, K0, q_min = fast
     max_iter = check_count(max_iter, "max_iter")
     grad_steps = check_count(grad_steps, "grad_steps", minimum=0)
     if not (accuracy_tol > 0):
@@ -859,7 +1000,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                       f"{_where(conds > COND_WARN)}; K loses about log10(cond) digits of the data's accuracy. "
                       f"A probe covering the plant's time scales, longer intervals or scaled states help",
                       ConditioningWarning, stacklevel=2)
-    q_definite = bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
+    q_definite = q_min > 0 if q_min is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(z, torch.Tensor) and z.requires_grad
         for z in (data.dxx, data.Ixx, data.Ixu, data.Ixpsi, Q, R, K0))
@@ -870,19 +1011,27 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             ". Note: these data carry a camouflage record, which algorithm='alg1' ignores; "
             "use algorithm='reduced' or 'alg2'")
     Ks, Ps = [K0.detach()], []
-    el_conv = torch.zeros(batch, dtype=torch.bool, device=K0.device)
+    # (unbatched: the per-element convergence flag is a Python bool until the loop ends)
+    flat = len(batch) == 0
+    el_conv = False if flat else torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
         for it in range(1, max_iter + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
-            Ks.append(K.detach())
-            Ps.append(P.detach())
+            Ks.append(_nograd(K))
+            Ps.append(_nograd(P))
             if P_prev is not None:
                 # (a NaN entry makes d_el and delta NaN: every comparison below is then false, as for inf)
-                d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
-                delta = float(d_el.max())
-                el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                if flat:
+                    # both norms in one reduction, one synchronisation
+                    num, den = torch.linalg.vector_norm(torch.stack((P - P_prev, P)), dim=(-2, -1)).tolist()
+                    delta = num / max(den, 1e-300)
+                    el_conv = delta < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                else:
+                    d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
+                    delta = float(d_el.max())
+                    el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
                 # Converged, or stalled at the data's precision floor (Newton's quadratic decrease has
                 # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
                 # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
@@ -891,18 +1040,20 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                 if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
                                                           or (theta < 1 and theta / (1 - theta) * delta < tol))):
                     converged = True
-                    el_conv = torch.ones_like(el_conv)
+                    el_conv = True if flat else torch.ones_like(el_conv)
                     break
                 delta_prev = delta
             P_prev = P
+    if flat:
+        el_conv = torch.tensor(el_conv, device=K0.device)
     # Positive definiteness of every P_k, decided after the loop by one batched eigenvalue call: the findings and
     # messages are those of a check after each iteration (the first offending k is reported), the iterations
     # after it only cost time. A non-finite P_k counts as not positive definite.
     P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
     fin = torch.isfinite(P_hist).flatten(-2).all(-1)
     all_fin = bool(fin.all())
-    eye_n = torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)
-    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(fin[..., None, None], P_hist, eye_n))
+    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
+        fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
     lo, hi = ev[..., 0], ev[..., -1].abs()
     bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
     if not all_fin:
@@ -940,31 +1091,32 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     else:
         with torch.no_grad():
             rel = fd.residual(K_in, Qd, K)
-    rel = rel.detach()
-    finite = torch.isfinite(K.detach()).flatten(-2).all(-1) & torch.isfinite(rel)
+    rel = _nograd(rel)
+    finite = torch.isfinite(_nograd(K)).flatten(-2).all(-1) & torch.isfinite(rel)
     est = None
     if estimate_error:
         with torch.no_grad():
             eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
             if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
                 gen = torch.Generator(device=K.device).manual_seed(12345)
-                est = ERROR_SAFETY * fd.first_order_error(K_in.detach(), K.detach(), P.detach(),
-                                                          None if BtP is None else BtP.detach(), Qd.detach(),
+                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
+                                                          None if BtP is None else _nograd(BtP), _nograd(Qd),
                                                           eta, gen)
             else:
                 est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, batch, rank_rtol)
             est = torch.where(finite, est, torch.full_like(est, float("inf")))
-    ok = pd_ok & el_conv & finite
+    ok = valid = pd_ok & el_conv & finite
     if est is not None:
-        inaccurate = ok & ~(est <= accuracy_tol)
+        accurate = est <= accuracy_tol
+        inaccurate = valid & ~accurate
         if bool(inaccurate.any()):
             warnings.warn(f"{what}: the estimated relative error of K is {float(est[inaccurate].max()):.1e} > "
                           f"accuracy_tol={accuracy_tol:.0e}{_where(inaccurate)} (data error about "
                           f"{float(eta.max()):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
                           f"default, chosen from the probe's band), a probe band matched to the plant, or more "
                           f"intervals", AccuracyWarning, stacklevel=2)
-        ok = ok & (est <= accuracy_tol)
-    not_ok = ~(pd_ok & el_conv & finite)
+        ok = valid & accurate
+    not_ok = ~valid
     if bool(not_ok.any()) and not check_stability:
         warnings.warn(f"{what}: the result is not valid{_where(not_ok)}: some P_k was not positive definite, "
                       f"the iteration did not converge or K is not finite there (LearnResult.ok)",

@@ -274,3 +274,35 @@ def test_batched_normal_equations_match_numpy_lstsq():
         for i in range(32):
             ref = np.linalg.lstsq(A[i], r[i], rcond=None)[0]
             assert np.linalg.norm(x[i] - ref) <= 1e-12 * np.linalg.cond(A[i]) * np.linalg.norm(ref)
+
+
+@pytest.mark.parametrize("algorithm", ["alg1", "reduced", "alg2"])
+def test_unbatched_fast_path_equals_batched_path(consensus, algorithm):
+    # One unbatched problem runs the dedicated no-grad path (_step_flat, _validate_fast, one-sync convergence
+    # test); the same problem as a batch of one runs the general path. They must agree to rounding.
+    _, s, _, _, nominal, camo = consensus
+    data = nominal if algorithm == "alg1" else camo
+    one = IntervalData(**{k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in vars(data).items()})
+    flat = learn(data, s["Q"], s["R"], s["K0"], algorithm=algorithm)
+    batched = learn(one, s["Q"], s["R"], s["K0"], algorithm=algorithm)
+    assert flat.iterations == batched.iterations
+    for name in ("K", "P", "P_history", "K_history"):
+        torch.testing.assert_close(getattr(flat, name), getattr(batched, name)[0], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(flat.residual, batched.residual[0], rtol=1e-6, atol=1e-15)
+    torch.testing.assert_close(flat.K_error_estimate, batched.K_error_estimate[0], rtol=1e-6, atol=0)
+    assert abs(flat.cond - batched.cond) <= 1e-9 * batched.cond
+    assert bool(flat.ok) == bool(batched.ok[0]) and bool(flat.element_converged) == bool(batched.element_converged[0])
+
+
+def test_learn_under_inference_mode(consensus):
+    # Inference tensors have no version counter (the cache key of the kept factorisation reads it): learn must
+    # work under torch.inference_mode and give the same gain.
+    _, s, K_ref, _, nominal, _ = consensus
+    ref = learn(nominal, s["Q"], s["R"], s["K0"], algorithm="alg1")
+    with torch.inference_mode():
+        got = learn(nominal, s["Q"], s["R"], s["K0"], algorithm="alg1")
+        data_inf = IntervalData(**{k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in vars(nominal).items()})
+        got2 = learn(data_inf, s["Q"].clone(), s["R"].clone(), s["K0"].clone(), algorithm="reduced")
+    torch.testing.assert_close(got.K, ref.K, rtol=1e-12, atol=1e-12)
+    assert rel(got2.K, K_ref) < 1e-6
+    assert got.iterations == ref.iterations
