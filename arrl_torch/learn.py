@@ -148,7 +148,7 @@ class _Factored:
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p = n, m, p
         U = data.Ixu + data.Ixpsi if (algorithm == "reduced" and data.Ixpsi is not None) else data.Ixu
-        w = sym_weights(n, dtype=data.Ixx.dtype, device=data.Ixx.device)
+        w = _sym_weights_cached(n, data.Ixx.dtype, data.Ixx.device)
         self.use_psi = algorithm == "alg2"
         fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
         D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
@@ -169,7 +169,7 @@ class _Factored:
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
             self.householder = None
-        self.D = D.detach()
+        self.D = _nograd(D)
         if batch is not None:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
@@ -306,6 +306,17 @@ class _Factored:
         """``(key, (K, Q), A_bot, r_bot, store, R K, None, [r_bot, r_top])``: the K-problem alone (rows ``f:``)
         at ``K_k = K`` and the top rows' right-hand side, kept like :meth:`_entry` (the last one, outside autograd)
         with the factorisation of ``A_bot`` in ``store``."""
+        entry = self._bentry_raw(K, Q)
+        if entry[2] is None:
+            # An unbatched entry (_bentry_flat): its views of the buffer, made on first use outside _step_flat.
+            n, m, f, d = self.n, self.m, self.f, self.d
+            nm, db, buf = n * m, d - f, entry[4]["buf"]
+            entry[2] = buf.as_strided((db, nm), (1, db))
+            entry[3] = buf.as_strided((db,), (1,), nm * db)
+            entry[7] = buf.as_strided((d,), (1,), nm * db)
+        return entry
+
+    def _bentry_raw(self, K: torch.Tensor, Q: torch.Tensor):
         key = _cache_key(K, Q)
         cache = self.__dict__.get("_lastb")
         if cache is not None and key is not None and cache[0] == key:
@@ -358,8 +369,8 @@ class _Factored:
         Qk = torch.addmm(Q, K.transpose(-1, -2), RK)
         torch.mm(Qk.view(1, n * n), Wcat, out=buf.as_strided((1, d), (d, 1), nm * db))   # [r_bot, r_top]
         aug = buf.as_strided((db, nm + 1), (1, db))                                       # [A_bot, r_bot]
-        return (key, (K, Q), buf.as_strided((db, nm), (1, db)), buf.as_strided((db,), (1,), nm * db),
-                {"aug": aug}, RK, None, buf.as_strided((d,), (1,), nm * db))
+        # (a list: A_bot, r_bot and [r_bot, r_top], views of buf, are filled in by _bentry when asked for)
+        return [key, (K, Q), None, None, {"aug": aug, "buf": buf}, RK, None, None]
 
     def _step_flat(self, K: torch.Tensor, Q: torch.Tensor):
         """:meth:`step` for one unbatched problem outside autograd (same operations as the general path, fewer
@@ -367,16 +378,17 @@ class _Factored:
         n, m, f, d = self.n, self.m, self.f, self.d
         nm = n * m
         _, WtT, G2, fi = self._flat_parts()
-        entry = self._bentry(K, Q)
+        entry = self._bentry_raw(K, Q)
         store = entry[4]
         if "qr" not in store:
             store["qr"] = torch.geqrf(store["aug"])
         hh = store["qr"][0]
-        k = torch.linalg.solve_triangular(hh[:nm, :nm], hh[:nm, nm:], upper=True).view(nm)
+        k = torch.linalg.solve_triangular(hh[:nm, :nm], hh[:nm, nm:], upper=True)              # (nm, 1)
         Kn = k.view(m, n)
-        y_x = torch.mm(Kn.transpose(-1, -2), entry[5]).view(n * n)                       # vec(K_{k+1}' R K_k)
-        rhs = torch.addmv(torch.addmv(entry[7][d - f:], WtT, y_x, alpha=-2), G2, k)
-        theta = torch.linalg.solve_triangular(self.RFc, rhs.view(f, 1), upper=True)
+        y_x = torch.mm(Kn.transpose(-1, -2), entry[5]).view(n * n, 1)                    # vec(K_{k+1}' R K_k)
+        r_top = store["buf"].as_strided((f, 1), (1, 1), nm * (d - f) + d - f)
+        rhs = torch.addmm(torch.addmm(r_top, WtT, y_x, alpha=-2), G2, k)                 # (f, 1)
+        theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True)
         P = torch.take(theta, fi)
         BtP = -0.5 * theta.view(f)[self.p:].reshape(n, m).transpose(-1, -2) if self.use_psi else None
         return P, Kn, BtP, None
@@ -513,20 +525,20 @@ class _Factored:
         """Rank, column count and condition number of the iteration matrix at ``K0`` (``P``, ``K`` columns,
         camouflage columns projected out)."""
         p, f = self.p, self.f
-        RD = self.RD.detach()
+        RD = _nograd(self.RD)
         if not self.use_psi:
             # G = [R_D[:, :p], A] has zeros below row p in its first p columns (R_D is upper triangular), so its
             # triangular factor is [[R_D[:p, :p], A[:p]], [0, qr(A[p:])]]: only the (d - p) x nm block is
             # factored (d - p = p + nm >= nm rows). A[p:] is the first iteration's K-problem (f = p): its
             # Householder factor is kept for it (used only when the fixed block is regular).
-            entry = self._bentry(K0.detach(), Q.detach())
-            A_bot = entry[2].detach()
-            hh2, tau2 = torch.geqrf(entry[4]["aug"].detach())
+            entry = self._bentry(_nograd(K0), _nograd(Q))
+            A_bot = _nograd(entry[2])
+            hh2, tau2 = torch.geqrf(_nograd(entry[4]["aug"]))
             if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
             nm = A_bot.shape[-1]
             R2 = torch.where(_upper_mask(nm, hh2.device), hh2[..., :nm, :nm], 0.0)
-            A_top = self._kcols(entry[5].detach(), self.C_Ut.detach(), self.Wm_t.detach(), self.m, self.n, p)
+            A_top = self._kcols(_nograd(entry[5]), _nograd(self.C_Ut), _nograd(self.Wm_t), self.m, self.n, p)
             top = torch.cat([RD[..., :p, :p], A_top], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
@@ -567,7 +579,8 @@ class _Factored:
         ``Q_D' e`` is applied with the Householder reflectors of the one QR (no ``Q_D`` is formed)."""
         n, p, f = self.n, self.p, self.f
         iab, half = _sym_gather(n, K.device, K.dtype)
-        RK = self.R @ K_prev
+        entry = self._bentry(K_prev, Q)
+        RK = entry[5]                                                             # R K_prev
         X = Q + K_prev.transpose(-1, -2) @ RK - 2 * RK.transpose(-1, -2) @ K
         w_xx = (X + X.transpose(-1, -2)).flatten(-2)[..., iab] * half
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
@@ -578,16 +591,17 @@ class _Factored:
         e = eta.unsqueeze(-1) * sd * noise
         hh, tau = self.householder
         shape = e.shape[:-1]
-        hh = hh.detach().expand(*shape, *hh.shape[-2:])
-        tau = tau.detach().expand(*shape, tau.shape[-1])
+        hh, tau = _nograd(hh), _nograd(tau)
+        if hh.shape[:-2] != shape:
+            hh, tau = hh.expand(*shape, *hh.shape[-2:]), tau.expand(*shape, tau.shape[-1])
         g = torch.ormqr(hh, tau, e.unsqueeze(-1), left=True, transpose=True)[..., :self.d, :]   # Q_D' e
-        entry = self._bentry(K_prev, Q)
         dk = self._solve_bot(entry[2], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
 _MASKS: dict = {}
 _GATHER: dict = {}
+_SYMW: dict = {}
 
 
 def _nograd(z: torch.Tensor) -> torch.Tensor:
@@ -602,6 +616,14 @@ def _cache_key(K: torch.Tensor, Q: torch.Tensor):
     if K.is_inference() or Q.is_inference():
         return None
     return (K.data_ptr(), K.shape, K.stride(), K._version, Q.data_ptr(), Q.shape, Q.stride(), Q._version)
+
+
+def _sym_weights_cached(n: int, dtype, device) -> torch.Tensor:
+    """:func:`~arrl_torch.linalg.sym_weights` (cached per size, dtype and device; never written to)."""
+    key = (n, dtype, str(device))
+    if key not in _SYMW:
+        _SYMW[key] = sym_weights(n, dtype=dtype, device=device)
+    return _SYMW[key]
 
 
 def _sym_gather(n: int, device, dtype):
@@ -637,8 +659,7 @@ def _cond_start(shape, q: int, dtype, device) -> torch.Tensor:
 
 def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
-    and inverse power iteration (two triangular solves, as one ``cholesky_solve`` with ``Rt`` as the factor of
-    ``Rt'Rt``): a lower bound, usually within a factor of two (with the default 8 steps within 3e-4 of the exact
+    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the default 8 steps within 3e-4 of the exact
     value on the iteration matrices of the benchmark and the consensus network, 1e-6 with 12); ``inf`` for a zero
     on the diagonal."""
     q = Rt.shape[-1]
@@ -646,25 +667,29 @@ def _cond_estimate(Rt: torch.Tensor, iters: int = 8) -> torch.Tensor:
     y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
-    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: the iterates are normalised only
-    # every third step (the directions are those of the step-by-step normalised iteration). An overflow
-    # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
-    # (x never shrinks, sigma_max >= 1, and y grows, sigma_min <= 1: their norms are never zero.)
+    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: x grows by at most q^2 per step and is
+    # normalised once, at the end; y (growing by 1 / sigma_min^2) every third step (the directions are those of
+    # the step-by-step normalised iteration). An overflow (sigma_min below ~1e-50 of sigma_max) gives inf, which
+    # the callers treat as singular and check exactly. (x never shrinks, sigma_max >= 1, and y grows,
+    # sigma_min <= 1: their norms are never zero.)
     scale = Rt.abs().amax((-2, -1), keepdim=True)
     Rt = Rt / scale.masked_fill(scale == 0, 1.0)
+    any_singular = bool(singular.any())
     Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt) \
-        if bool(singular.any()) else Rt
-    Rh = Rt.transpose(-1, -2)
+        if any_singular else Rt
+    Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
     for i in range(iters):
         x = (x @ Rh) @ Rt
-        y = torch.cholesky_solve(y, Rs, upper=True)                      # Rs^-1 Rs^-T y
+        y = torch.linalg.solve_triangular(Rs, torch.linalg.solve_triangular(Rsh, y, upper=False), upper=True)
         if i % 3 == 2 or i == iters - 1:
-            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
             y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True)
+    x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
     smax = torch.linalg.vector_norm(x @ Rh, dim=(-2, -1))
     # 1 / sigma_min = || Rs^-T y ||
     cond = smax * torch.linalg.vector_norm(
-        torch.linalg.solve_triangular(Rs.transpose(-1, -2), y, upper=False), dim=(-2, -1))
+        torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
+    if not any_singular:
+        return cond.nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)
     return torch.where(torch.isfinite(cond) & ~singular, cond, math.inf)
 
 
@@ -713,7 +738,7 @@ def _validate_fast(data, Q, R, K0, algorithm):
         if K0.dim() < 2 or K0.shape[-2:] != (m, n):
             return None
         zs = [getattr(data, f, None) for f in _DATA_CORE] + [Q, R, K0]
-        total = torch.stack([z.detach().sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
+        total = torch.stack([_nograd(z).sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
         if not math.isfinite(float(total)):
             return None
         Qd, Rd = Q.detach(), R.detach()
@@ -1050,8 +1075,8 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     # messages are those of a check after each iteration (the first offending k is reported), the iterations
     # after it only cost time. A non-finite P_k counts as not positive definite.
     P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
-    fin = torch.isfinite(P_hist).flatten(-2).all(-1)
-    all_fin = bool(fin.all())
+    all_fin = bool(torch.isfinite(P_hist).all())
+    fin = None if all_fin else torch.isfinite(P_hist).flatten(-2).all(-1)
     ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
         fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
     lo, hi = ev[..., 0], ev[..., -1].abs()
