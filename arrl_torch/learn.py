@@ -163,8 +163,9 @@ class _Factored:
         if mode == "r":
             # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
             hh, tau = torch.geqrf(D)
-            # (a select with a cached mask: triu on geqrf's column-major output is about three times slower)
-            RD = torch.where(_upper_mask(d, hh.device), hh[..., :d, :], 0.0)       # (*b, d, d)
+            # (geqrf's output is column-major: the lower triangle of its row-major transpose, transposed back, is
+            # a pass in storage order; triu, or a select with a mask, on it is about two and 1.7 times slower)
+            RD = hh[..., :d, :].mT.tril().mT                                       # (*b, d, d), column-major
             self.householder = (hh, tau)
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
@@ -537,7 +538,7 @@ class _Factored:
             if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
             nm = A_bot.shape[-1]
-            R2 = torch.where(_upper_mask(nm, hh2.device), hh2[..., :nm, :nm], 0.0)
+            R2 = hh2[..., :nm, :nm].mT.tril().mT
             A_top = self._kcols(_nograd(entry[5]), _nograd(self.C_Ut), _nograd(self.Wm_t), self.m, self.n, p)
             top = torch.cat([RD[..., :p, :p], A_top], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
@@ -599,7 +600,6 @@ class _Factored:
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
-_MASKS: dict = {}
 _GATHER: dict = {}
 _SYMW: dict = {}
 
@@ -633,14 +633,6 @@ def _sym_gather(n: int, device, dtype):
         a, b = sym_pairs(n, device)
         _GATHER[key] = (a * n + b, torch.where(a == b, 0.5, 1.0).to(dtype))
     return _GATHER[key]
-
-
-def _upper_mask(d: int, device) -> torch.Tensor:
-    """``(d, d)`` bool mask of the upper triangle (cached per size and device)."""
-    key = (d, str(device))
-    if key not in _MASKS:
-        _MASKS[key] = torch.ones(d, d, dtype=torch.bool, device=device).triu()
-    return _MASKS[key]
 
 
 _START: dict = {}
@@ -1069,8 +1061,6 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                     break
                 delta_prev = delta
             P_prev = P
-    if flat:
-        el_conv = torch.tensor(el_conv, device=K0.device)
     # Positive definiteness of every P_k, decided after the loop by one batched eigenvalue call: the findings and
     # messages are those of a check after each iteration (the first offending k is reported), the iterations
     # after it only cost time. A non-finite P_k counts as not positive definite.
@@ -1107,8 +1097,10 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                 if bool(b.any()):
                     _raise_pd(raw0 if k == 0 else b, lo[..., k], k, hint)
         pd_ok = ~torch.stack(bad, -1).any(-1)
+        if flat:
+            pd_ok = bool(pd_ok)
     else:
-        pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
+        pd_ok = True if flat else torch.ones(batch, dtype=torch.bool, device=K0.device)
     if needs_grad:
         K = K.detach()
         for j in range(max(grad_steps, 1)):
@@ -1117,6 +1109,10 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         with torch.no_grad():
             rel = fd.residual(K_in, Qd, K)
     rel = _nograd(rel)
+    if flat:
+        return _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged, el_conv, pd_ok, stab,
+                            estimate_error, data_err, accuracy_tol, check_stability, what, cond, rank, required,
+                            algorithm, rank_rtol)
     finite = torch.isfinite(_nograd(K)).flatten(-2).all(-1) & torch.isfinite(rel)
     est = None
     if estimate_error:
@@ -1151,6 +1147,54 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                        iterations=it, converged=converged, residual=rel, rank=rank,
                        required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est, ok=ok,
                        element_converged=el_conv, stability=stab)
+
+
+def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged, el_conv, pd_ok, stab,
+                 estimate_error, data_err, accuracy_tol, check_stability, what, cond, rank, required, algorithm,
+                 rank_rtol) -> LearnResult:
+    """The end of :func:`learn` for one unbatched problem (``el_conv``, ``pd_ok`` Python bools): the same error
+    estimate, flags and warnings as the batched code, with the finiteness of ``K`` and the residual and the
+    estimate read in one synchronisation (a finite sum of ``K`` proves every entry finite; otherwise the entries
+    are tested)."""
+    eta = None
+    if estimate_error:
+        with torch.no_grad():
+            eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
+            if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
+                gen = torch.Generator(device=K.device).manual_seed(12345)
+                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
+                                                          None if BtP is None else _nograd(BtP), _nograd(Q),
+                                                          eta, gen)
+            else:
+                est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, (), rank_rtol)
+        k_sum, rel_v, est_v = torch.stack((_nograd(K).sum(), rel, est)).tolist()
+    else:
+        est = None
+        k_sum, rel_v = torch.stack((_nograd(K).sum(), rel)).tolist()
+    finite = math.isfinite(rel_v) and (math.isfinite(k_sum) or bool(torch.isfinite(_nograd(K)).all()))
+    valid = pd_ok and el_conv and finite
+    ok = valid
+    if est is not None:
+        if not finite:
+            est, est_v = torch.full_like(est, float("inf")), math.inf
+        accurate = est_v <= accuracy_tol
+        if valid and not accurate:
+            warnings.warn(f"{what}: the estimated relative error of K is {est_v:.1e} > "
+                          f"accuracy_tol={accuracy_tol:.0e} (data error about "
+                          f"{float(eta):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
+                          f"default, chosen from the probe's band), a probe band matched to the plant, or more "
+                          f"intervals", AccuracyWarning, stacklevel=3)
+        ok = valid and accurate
+    if not valid and not check_stability:
+        warnings.warn(f"{what}: the result is not valid: some P_k was not positive definite, "
+                      f"the iteration did not converge or K is not finite there (LearnResult.ok)",
+                      AccuracyWarning, stacklevel=3)
+    device = K.device
+    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
+                       iterations=it, converged=converged and pd_ok and finite, residual=rel, rank=rank,
+                       required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est,
+                       ok=torch.tensor(ok, device=device), element_converged=torch.tensor(el_conv, device=device),
+                       stability=stab)
 
 
 def learn_alg1(data, Q, R, K0=None, **kw) -> LearnResult:
