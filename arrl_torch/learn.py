@@ -344,17 +344,17 @@ class _Factored:
 
     def _flat_parts(self):
         """Constants of the unbatched no-grad path (:meth:`_bentry_flat`, :meth:`_step_flat`), built once on first
-        use from ``R_D`` and ``R``: ``Wcat = -[W_bot | W_top]`` ``(n^2, d)``, so that one product gives the
-        right-hand side ``[r_bot, r_top]``; ``-W_top'`` as a view of it; ``G2 = 2 R_D[:f, Ixu] (I (x) R')``
+        use from ``R_D`` and ``R``: ``-W_top'`` (a view); ``G2 = 2 R_D[:f, Ixu] (I (x) R')``
         ``(f, nm)``, which takes the term ``2 R_D[:f, Ixu] vec(K_{k+1}' R)`` of the back-substitution to
         ``G2 vec(K_{k+1})`` (``R`` is fixed); the gather of ``P`` from ``theta`` as an ``(n, n)`` index."""
         parts = self.__dict__.get("_flat")
         if parts is None:
             n, m, f, d = self.n, self.m, self.f, self.d
             db = d - f
-            Wcat = torch.cat([self.Wb, self.Wt], -1)                                    # (n^2, d), negated
+            # (no copy of [W_bot | W_top] for one product: a step reads every constant once, and at this size they
+            # come from memory after other work, so a second copy of W costs more than the call it saves)
             G2 = (self.RDu_t.reshape(f, n, m) @ self.R.transpose(-1, -2)).transpose(-1, -2).reshape(f, m * n)
-            parts = (Wcat, Wcat[:, db:].transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
+            parts = (None, self.Wt.transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
             self._flat = parts
         return parts
 
@@ -363,12 +363,12 @@ class _Factored:
         buffer (``A_bot'`` row-major, so ``[A_bot, r_bot]`` is its column-major transposed view), no cat."""
         n, m, f, d = self.n, self.m, self.f, self.d
         nm, db = n * m, d - f
-        Wcat = self._flat_parts()[0]
         buf = torch.empty(nm * db + d, dtype=self.RD.dtype, device=self.RD.device)
         RK = torch.mm(self.R, K)
         torch.addmm(self.C_Ub, RK, self.Wm_b, alpha=2, out=buf.as_strided((m, n * db), (n * db, 1)))  # A_bot'
-        Qk = torch.addmm(Q, K.transpose(-1, -2), RK)
-        torch.mm(Qk.view(1, n * n), Wcat, out=buf.as_strided((1, d), (d, 1), nm * db))   # [r_bot, r_top]
+        qf = torch.addmm(Q, K.transpose(-1, -2), RK).view(1, n * n)                     # vec(Q_k)'
+        torch.mm(qf, self.Wb, out=buf.as_strided((1, db), (db, 1), nm * db))              # r_bot
+        torch.mm(qf, self.Wt, out=buf.as_strided((1, f), (f, 1), nm * db + db))          # r_top
         aug = buf.as_strided((db, nm + 1), (1, db))                                       # [A_bot, r_bot]
         # (a list: A_bot, r_bot and [r_bot, r_top], views of buf, are filled in by _bentry when asked for)
         return [key, (K, Q), None, None, {"aug": aug, "buf": buf}, RK, None, None]
