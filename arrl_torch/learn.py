@@ -349,12 +349,11 @@ class _Factored:
         ``G2 vec(K_{k+1})`` (``R`` is fixed); the gather of ``P`` from ``theta`` as an ``(n, n)`` index."""
         parts = self.__dict__.get("_flat")
         if parts is None:
-            n, m, f, d = self.n, self.m, self.f, self.d
-            db = d - f
+            n, m, f = self.n, self.m, self.f
             # (no copy of [W_bot | W_top] for one product: a step reads every constant once, and at this size they
             # come from memory after other work, so a second copy of W costs more than the call it saves)
             G2 = (self.RDu_t.reshape(f, n, m) @ self.R.transpose(-1, -2)).transpose(-1, -2).reshape(f, m * n)
-            parts = (None, self.Wt.transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
+            parts = (self.Wt.transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
             self._flat = parts
         return parts
 
@@ -378,7 +377,7 @@ class _Factored:
         calls: the constants of :meth:`_flat_parts`, one buffer for the K-problem)."""
         n, m, f, d = self.n, self.m, self.f, self.d
         nm = n * m
-        _, WtT, G2, fi = self._flat_parts()
+        WtT, G2, fi = self._flat_parts()
         entry = self._bentry_raw(K, Q)
         store = entry[4]
         if "qr" not in store:
@@ -387,7 +386,7 @@ class _Factored:
         k = torch.linalg.solve_triangular(hh[:nm, :nm], hh[:nm, nm:], upper=True)              # (nm, 1)
         Kn = k.view(m, n)
         y_x = torch.mm(Kn.transpose(-1, -2), entry[5]).view(n * n, 1)                    # vec(K_{k+1}' R K_k)
-        r_top = store["buf"].as_strided((f, 1), (1, 1), nm * (d - f) + d - f)
+        r_top = store["buf"].as_strided((f, 1), (1, 1), (nm + 1) * (d - f))
         rhs = torch.addmm(torch.addmm(r_top, WtT, y_x, alpha=-2), G2, k)                 # (f, 1)
         theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True)
         P = torch.take(theta, fi)
