@@ -152,7 +152,7 @@ class _Factored:
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p = n, m, p
         U = data.Ixu + data.Ixpsi if (algorithm == "reduced" and data.Ixpsi is not None) else data.Ixu
-        w = sym_weights(n, dtype=data.Ixx.dtype, device=data.Ixx.device)
+        w = _sym_weights_cached(n, data.Ixx.dtype, data.Ixx.device)
         self.use_psi = algorithm == "alg2"
         fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
         D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
@@ -167,30 +167,45 @@ class _Factored:
         if mode == "r":
             # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
             hh, tau = torch.geqrf(D)
-            # (a select with a cached mask: triu on geqrf's column-major output is about three times slower)
-            RD = torch.where(_upper_mask(d, hh.device), hh[..., :d, :], 0.0)       # (*b, d, d)
+            # (geqrf's output is column-major: the lower triangle of its row-major transpose, transposed back, is
+            # a pass in storage order; triu, or a select with a mask, on it is about two and 1.7 times slower)
+            RD = hh[..., :d, :].mT.tril().mT                                       # (*b, d, d), column-major
             self.householder = (hh, tau)
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
             self.householder = None
-        self.D = D.detach()
+        self.D = _nograd(D)
         if batch is not None:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
         batch = RD.shape[:-2]
-        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block.
-        Wr = torch.index_select(RD[..., :, f:f + p].transpose(-1, -2).contiguous(), -2,
-                                _full_index(n, RD.device).reshape(-1))            # (*b, n^2, d): [(e, d'), i]
-        # The iteration matrix is built column-major: its transpose (nm x d, rows (c, d')) is one wide product
+        # W_i = sym_to_full(R_D[i, f:f + p]) for every row i, gathered as whole rows of the transposed block, in
+        # two parts: rows f: (the K-problem, formed every iteration) and rows :f (the back-substitution and the
+        # rank check), each contiguous so that an iteration reads only the part it needs. Both are kept negated
+        # (-W), so that the right-hand side -vec(Q_k)' W is one product.
+        fi = _full_index(n, RD.device).reshape(-1)
+        Wt = torch.index_select(RD[..., :f, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()   # (n^2, f)
+        Wb = torch.index_select(RD[..., f:, f:f + p].transpose(-1, -2).contiguous(), -2, fi).neg_()   # (n^2, d-f)
+        # The iteration matrix is built column-major: its transpose (nm x rows, rows (c, d')) is one wide product
         # (R K_k) [c, e] Wm [e, (d', i)] plus a constant, with no transposition of the result.
-        self.Wm = Wr.reshape(*batch, n, n * d)                                   # [e, (d', i)]
-        self.Wr = Wr
+        self.Wt, self.Wb = Wt, Wb
+        self.Wm_t, self.Wm_b = Wt.reshape(*batch, n, n * f), Wb.reshape(*batch, n, n * (d - f))  # -[e, (d', i)]
         RDu = RD[..., :, f + p:].reshape(*batch, d, n, m)
         self.R = R
         # Coefficient of K_{k+1}[c, d'] from int u'RK x: -2 (R U_i')[c, d'].
         # (one product with a permuted copy of the small R_D block; einsum would permute the larger result)
-        self.C_U = -2 * (R.expand(*batch, m, m) @ RDu.permute(*range(len(batch)), -1, -2, -3).reshape(*batch, m, n * d))
+        Re = R.expand(*batch, m, m)
+        perm = (*range(len(batch)), -1, -2, -3)
+        self.C_Ut = -2 * (Re @ RDu[..., :f, :, :].permute(*perm).reshape(*batch, m, n * f))
+        self.C_Ub = -2 * (Re @ RDu[..., f:, :, :].permute(*perm).reshape(*batch, m, n * (d - f)))
+        # Back-substitution (docs/theory.md, section 5): with w the solution's coefficients on the Ixx, Ixu columns
+        # of D, the top rows of R_D w vanish for R_F theta_F = -R_D[:f, f:] w
+        # = r_top + 2 W_top' vec(K_{k+1}' R K_k) + 2 R_D[:f, Ixu] vec(K_{k+1}' R) (W_top's columns of the pairs
+        # (a, b) and (b, a) are equal, so a matrix and its transpose give the same product).
+        self.RDu_t = RD[..., :f, f + p:]                                                   # (*b, f, nm), a view
         self.RF = RD[..., :f, :f]
+        # Column-major copy for the per-iteration triangular solve (LAPACK's layout: no copy per call).
+        self.RFc = self.RF.transpose(-1, -2).contiguous().transpose(-1, -2)
         # Rank of the fixed block: decided lazily (_fixed_rank), or by rank_check's condition estimate of the
         # iteration matrix, which bounds the fixed block's (its columns are a subset).
         self._rank_F = None
@@ -229,7 +244,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k != "_last":
+            if k not in ("_last", "_lastb", "_full_w", "_flat"):      # (caches: rebuilt from the detached parts)
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -245,9 +260,9 @@ class _Factored:
         # The last iteration, the residual and the error estimate all use the matrices at the same K: the
         # last pair is kept (outside autograd only; keyed by the storage, layout and version of K and Q, which the
         # cache keeps alive, so a detached view of the same K hits).
-        key = tuple((z.data_ptr(), z.shape, z.stride(), z._version) for z in (K, Q))
+        key = _cache_key(K, Q)
         cache = self.__dict__.get("_last")
-        if cache is not None and cache[0] == key:
+        if cache is not None and key is not None and cache[0] == key:
             return cache
         A, r = self._matrices(K, Q)
         entry = (key, (K, Q), A, r, {})
@@ -255,51 +270,180 @@ class _Factored:
             self._last = entry
         return entry
 
+    def _full(self):
+        """``(-Wm, -Wr, C_U)`` over all ``d`` rows (assembled once from the two parts, on first use: the rank check
+        of Algorithm 2, a rank-deficient fixed block, :meth:`matrices`)."""
+        full = self.__dict__.get("_full_w")
+        if full is None:
+            n, m, f, d = self.n, self.m, self.f, self.d
+            batch = self.Wt.shape[:-2]
+            Wr = torch.cat([self.Wt, self.Wb], -1)                                          # (*b, n^2, d)
+            C_U = torch.cat([self.C_Ut.reshape(*self.C_Ut.shape[:-1], n, f),
+                             self.C_Ub.reshape(*self.C_Ub.shape[:-1], n, d - f)], -1)
+            full = (Wr.reshape(*batch, n, n * d), Wr, C_U.reshape(*C_U.shape[:-2], n * d))
+            self._full_w = full
+        return full
+
+    @staticmethod
+    def _kcols(RK, C, Wm, m, n, rows, transposed=False):
+        """K-columns ``(*b, rows, nm)`` (column-major view): ``A' = C - 2 (R K_k) W = C + 2 (R K_k) Wm`` with the
+        negated ``Wm = -W``, one fused product-and-add (with ``transposed``, ``A'`` itself, ``(*b, nm, rows)``)."""
+        wb = Wm.shape[:-2]
+        if RK.shape[:-2] in (wb, ()) and C.shape[:-2] == wb:      # (torch.broadcast_shapes is slow)
+            At = torch.baddbmm(C.reshape(-1, m, n * rows), RK.expand(*wb, m, n).reshape(-1, m, n),
+                               Wm.reshape(-1, n, n * rows), alpha=2).reshape(*wb, m, n * rows)
+        else:
+            At = C + 2 * (RK @ Wm)
+        At = At.reshape(*At.shape[:-2], m * n, rows)
+        return At if transposed else At.transpose(-1, -2)
+
     def _matrices(self, K: torch.Tensor, Q: torch.Tensor):
         n, m, d = self.n, self.m, self.d
+        Wm, Wr, C_U = self._full()                                                        # (negated W)
         RK = self.R @ K
-        # Coefficient of K_{k+1}[c, d'] from int x'K_k'RK_{k+1}x: -2 (R K_k X_i)[c, d'], for all rows at once:
-        # A' = C_U - 2 (R K_k) Wm, one fused product-and-add; A is its column-major transposed view.
-        wb = self.Wm.shape[:-2]
-        if RK.shape[:-2] in (wb, ()) and self.C_U.shape[:-2] == wb:      # (torch.broadcast_shapes is slow)
-            At = torch.baddbmm(self.C_U.reshape(-1, m, n * d), RK.expand(*wb, m, n).reshape(-1, m, n),
-                               self.Wm.reshape(-1, n, n * d), alpha=-2).reshape(*wb, m, n * d)
-        else:
-            At = self.C_U - 2 * (RK @ self.Wm)
-        A = At.reshape(*At.shape[:-2], m * n, d).transpose(-1, -2)
+        # Coefficient of K_{k+1}[c, d'] from int x'K_k'RK_{k+1}x: -2 (R K_k X_i)[c, d'], for all rows at once.
+        A = self._kcols(RK, C_U, Wm, m, n, d)
         Qk = Q + K.transpose(-1, -2) @ RK
-        r = -(Qk.reshape(*Qk.shape[:-2], 1, n * n) @ self.Wr).squeeze(-2)
+        r = (Qk.reshape(*Qk.shape[:-2], 1, n * n) @ Wr).squeeze(-2)
         return A, r
+
+    def _bentry(self, K: torch.Tensor, Q: torch.Tensor):
+        """``(key, (K, Q), A_bot, r_bot, store, R K, None, [r_bot, r_top])``: the K-problem alone (rows ``f:``)
+        at ``K_k = K`` and the top rows' right-hand side, kept like :meth:`_entry` (the last one, outside autograd)
+        with the factorisation of ``A_bot`` in ``store``."""
+        entry = self._bentry_raw(K, Q)
+        if entry[2] is None:
+            # An unbatched entry (_bentry_flat): its views of the buffer, made on first use outside _step_flat.
+            n, m, f, d = self.n, self.m, self.f, self.d
+            nm, db, buf = n * m, d - f, entry[4]["buf"]
+            entry[2] = buf.as_strided((db, nm), (1, db))
+            entry[3] = buf.as_strided((db,), (1,), nm * db)
+            entry[7] = buf.as_strided((d,), (1,), nm * db)
+        return entry
+
+    def _bentry_raw(self, K: torch.Tensor, Q: torch.Tensor):
+        key = _cache_key(K, Q)
+        cache = self.__dict__.get("_lastb")
+        if cache is not None and key is not None and cache[0] == key:
+            return cache
+        if K.dim() == 2 and Q.dim() == 2 and self.RD.dim() == 2 and not (
+                K.requires_grad or Q.requires_grad or self.RD.requires_grad or self.R.requires_grad):
+            entry = self._bentry_flat(K, Q, key)
+            self._lastb = entry
+            return entry
+        n, m, db = self.n, self.m, self.d - self.f
+        RK = self.R @ K
+        At = self._kcols(RK, self.C_Ub, self.Wm_b, m, n, db, transposed=True)            # (*b, nm, d - f)
+        Qk = torch.addmm(Q, K.transpose(-1, -2), RK) if Q.dim() == 2 and RK.dim() == 2 else \
+            Q + K.transpose(-1, -2) @ RK
+        qf = Qk.reshape(*Qk.shape[:-2], 1, n * n)
+        r_bot = qf @ self.Wb                                                              # -vec(Q_k)' W_bot
+        # [A_bot, r_bot] column-major: its Householder QR gives Q'r_bot in its last column (no separate ormqr).
+        aug = torch.cat([At, r_bot.expand(*At.shape[:-2], 1, db)], -2).transpose(-1, -2)
+        rq = torch.cat([r_bot, qf @ self.Wt], -1).squeeze(-2)                             # [r_bot, r_top]
+        entry = (key, (K, Q), aug[..., :m * n], rq[..., :db], {"aug": aug}, RK, None, rq)
+        if not (torch.is_grad_enabled() and aug.requires_grad):
+            self._lastb = entry
+        return entry
+
+    def _flat_parts(self):
+        """Constants of the unbatched no-grad path (:meth:`_bentry_flat`, :meth:`_step_flat`), built once on first
+        use from ``R_D`` and ``R``: ``-W_top'`` (a view); ``G2 = 2 R_D[:f, Ixu] (I (x) R')``
+        ``(f, nm)``, which takes the term ``2 R_D[:f, Ixu] vec(K_{k+1}' R)`` of the back-substitution to
+        ``G2 vec(K_{k+1})`` (``R`` is fixed); the gather of ``P`` from ``theta`` as an ``(n, n)`` index."""
+        parts = self.__dict__.get("_flat")
+        if parts is None:
+            n, m, f = self.n, self.m, self.f
+            # (no copy of [W_bot | W_top] for one product: a step reads every constant once, and at this size they
+            # come from memory after other work, so a second copy of W costs more than the call it saves)
+            G2 = (self.RDu_t.reshape(f, n, m) @ self.R.transpose(-1, -2)).transpose(-1, -2).reshape(f, m * n)
+            parts = (self.Wt.transpose(-1, -2), 2 * G2, _full_index(n, self.RD.device).reshape(n, n))
+            self._flat = parts
+        return parts
+
+    def _bentry_flat(self, K: torch.Tensor, Q: torch.Tensor, key):
+        """:meth:`_bentry` for one unbatched problem outside autograd: ``[A_bot', r_bot, r_top]`` written into one
+        buffer (``A_bot'`` row-major, so ``[A_bot, r_bot]`` is its column-major transposed view), no cat."""
+        n, m, f, d = self.n, self.m, self.f, self.d
+        nm, db = n * m, d - f
+        buf = torch.empty(nm * db + d, dtype=self.RD.dtype, device=self.RD.device)
+        RK = torch.mm(self.R, K)
+        torch.addmm(self.C_Ub, RK, self.Wm_b, alpha=2, out=buf.as_strided((m, n * db), (n * db, 1)))  # A_bot'
+        qf = torch.addmm(Q, K.transpose(-1, -2), RK).view(1, n * n)                     # vec(Q_k)'
+        torch.mm(qf, self.Wb, out=buf.as_strided((1, db), (db, 1), nm * db))              # r_bot
+        torch.mm(qf, self.Wt, out=buf.as_strided((1, f), (f, 1), nm * db + db))          # r_top
+        aug = buf.as_strided((db, nm + 1), (1, db))                                       # [A_bot, r_bot]
+        # (a list: A_bot, r_bot and [r_bot, r_top], views of buf, are filled in by _bentry when asked for)
+        return [key, (K, Q), None, None, {"aug": aug, "buf": buf}, RK, None, None]
+
+    def _step_flat(self, K: torch.Tensor, Q: torch.Tensor):
+        """:meth:`step` for one unbatched problem outside autograd (same operations as the general path, fewer
+        calls: the constants of :meth:`_flat_parts`, one buffer for the K-problem)."""
+        n, m, f, d = self.n, self.m, self.f, self.d
+        nm = n * m
+        WtT, G2, fi = self._flat_parts()
+        entry = self._bentry_raw(K, Q)
+        store = entry[4]
+        if "qr" not in store:
+            store["qr"] = torch.geqrf(store["aug"])
+        hh = store["qr"][0]
+        k = torch.linalg.solve_triangular(hh[:nm, :nm], hh[:nm, nm:], upper=True)              # (nm, 1)
+        Kn = k.view(m, n)
+        y_x = torch.mm(Kn.transpose(-1, -2), entry[5]).view(n * n, 1)                    # vec(K_{k+1}' R K_k)
+        r_top = store["buf"].as_strided((f, 1), (1, 1), (nm + 1) * (d - f))
+        rhs = torch.addmm(torch.addmm(r_top, WtT, y_x, alpha=-2), G2, k)                 # (f, 1)
+        theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True)
+        P = torch.take(theta, fi)
+        BtP = -0.5 * theta.view(f)[self.p:].reshape(n, m).transpose(-1, -2) if self.use_psi else None
+        return P, Kn, BtP, None
 
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
-        entry = self._entry(K, Q)
-        A, r = entry[2], entry[3]
-        r = r.unsqueeze(-1)
-        A_top, r_top = A[..., :f, :], r[..., :f, :]
-        A_bot, r_bot = A[..., f:, :], r[..., f:, :]
-        if not self.full_rank_F:
-            U0t = self.U0.transpose(-1, -2)
-            A_bot, r_bot = torch.cat([U0t @ A_top, A_bot], -2), torch.cat([U0t @ r_top, r_bot], -2)
-        # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
-        # well-conditioned batch outside autograd; the factorisation is kept with the matrices (_solve_bot).
-        k = self._solve_bot(A_bot, r_bot, entry[4] if self.full_rank_F else None)   # (*b, nm, 1)
-        rest = r_top - A_top @ k
+        if not residual and K.dim() == 2 and Q.dim() == 2 and self.RD.dim() == 2 and self.full_rank_F and not (
+                K.requires_grad or Q.requires_grad or self.RD.requires_grad or self.R.requires_grad):
+            return self._step_flat(K, Q)
         if self.full_rank_F:
-            theta = torch.linalg.solve_triangular(self.RF, rest, upper=True)
+            # Only the K-problem is formed (rows f: of R_D); theta_F then follows from the solution's coefficients.
+            entry = self._bentry(K, Q)
+            A_bot, r_bot = entry[2], entry[3].unsqueeze(-1)
+            k = self._solve_bot(A_bot, r_bot, entry[4], own_rhs=True)                    # (*b, nm, 1)
+            Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
+            Knt = Kn.transpose(-1, -2)
+            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)     # K_{k+1}' R K_k, K_{k+1}' R
+            r_top = entry[7][..., self.d - f:]
+            Wt = self.Wt.transpose(-1, -2)                                                # -W_top' (f, n^2)
+            if y_x.dim() == 1 and Wt.dim() == 2:
+                rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+            else:
+                rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
+            theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True).squeeze(-1)
+            rel = None
+            if residual:
+                res = (A_bot @ k - r_bot).squeeze(-1)
+                rel = torch.linalg.vector_norm(res, dim=-1) / \
+                    torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         else:
-            theta = self.Finv @ rest
-        rel = None
-        if residual:
-            res = (A_bot @ k - r_bot).squeeze(-1)
-            rel = torch.linalg.vector_norm(res, dim=-1) / \
-                torch.linalg.vector_norm(r.squeeze(-1), dim=-1).clamp_min(1e-300)
-        theta = theta.squeeze(-1)
+            entry = self._entry(K, Q)
+            A, r = entry[2], entry[3]
+            r = r.unsqueeze(-1)
+            A_top, r_top = A[..., :f, :], r[..., :f, :]
+            U0t = self.U0.transpose(-1, -2)
+            A_bot, r_bot = torch.cat([U0t @ A_top, A[..., f:, :]], -2), torch.cat([U0t @ r_top, r[..., f:, :]], -2)
+            # Householder least squares (gels; differentiable for full column rank), or the normal equations for a
+            # well-conditioned batch outside autograd.
+            k = self._solve_bot(A_bot, r_bot, None)                                     # (*b, nm, 1)
+            theta = (self.Finv @ (r_top - A_top @ k)).squeeze(-1)
+            rel = None
+            if residual:
+                res = (A_bot @ k - r_bot).squeeze(-1)
+                rel = torch.linalg.vector_norm(res, dim=-1) / \
+                    torch.linalg.vector_norm(r.squeeze(-1), dim=-1).clamp_min(1e-300)
+            Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
         P = sym_to_full(theta[..., :p], n)
         # Raw Ixpsi column (d', c') carries -2 (B'P)[c', d'].
         BtP = -0.5 * theta[..., p:].reshape(*theta.shape[:-1], n, m).transpose(-1, -2) if self.use_psi else None
-        return P, k.squeeze(-1).reshape(*k.shape[:-2], m, n), BtP, rel
+        return P, Kn, BtP, rel
 
     def _lstsq(self, A: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """Least-squares solution ``(*b, nm, k)`` of ``A x = r``: for a well-conditioned batch of at least
@@ -321,14 +465,18 @@ class _Factored:
                     return x + dx
         return torch.linalg.lstsq(A, r, driver="gels").solution
 
-    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict]) -> torch.Tensor:
+    def _solve_bot(self, A: torch.Tensor, r: torch.Tensor, store: Optional[dict],
+                   own_rhs: bool = False) -> torch.Tensor:
         """Least-squares solution ``(*b, nm, k)`` of the K-problem ``A x = r``, ``A : (*b, rows, nm)``.
 
         Outside autograd the factorisation of ``A`` is kept in ``store`` (the cache entry of the matrices at
         this ``K``) and reused for a second right-hand side (the error estimate) or by the first iteration
         after the rank check. Householder QR (``geqrf``, ``ormqr``, a triangular solve: LAPACK's ``gels``
         in three calls) unless the batch qualifies for the normal equations (see :meth:`_lstsq`), which are
-        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``."""
+        refined twice and accepted when the last correction is below ``NORMAL_ACCEPT``. When ``store`` holds
+        ``"aug"``, the K-problem with its own right-hand side appended as a last column (``[A, r]``), that matrix
+        is factored instead: its first ``nm`` reflectors are those of ``A``, and for ``own_rhs`` (``r`` is that
+        column) ``Q'r`` is read from the last column of the factor."""
         if store is None or (torch.is_grad_enabled() and (A.requires_grad or r.requires_grad)):
             return self._lstsq(A, r)
         nm = A.shape[-1]
@@ -350,10 +498,12 @@ class _Factored:
                          <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
                     return x
         if "qr" not in store:
-            store["qr"] = torch.geqrf(A)
+            store["qr"] = torch.geqrf(store.get("aug", A))
         hh, tau = store["qr"]
-        c = torch.ormqr(hh, tau, r, left=True, transpose=True)[..., :nm, :]
-        return torch.linalg.solve_triangular(hh[..., :nm, :], c, upper=True)
+        if own_rhs and "aug" in store:
+            return torch.linalg.solve_triangular(hh[..., :nm, :nm], hh[..., :nm, nm:], upper=True)
+        c = torch.ormqr(hh[..., :nm], tau[..., :nm], r, left=True, transpose=True)[..., :nm, :]
+        return torch.linalg.solve_triangular(hh[..., :nm, :nm], c, upper=True)
 
     def data_rank(self) -> int:
         """Rank of the paper's data condition matrix ``[Ixx Ixu]`` (minimum over the batch)."""
@@ -362,12 +512,16 @@ class _Factored:
 
     def residual(self, K: torch.Tensor, Q: torch.Tensor, K_next: torch.Tensor) -> torch.Tensor:
         """Relative least-squares residual ``(*b,)`` of the iteration at ``K_k = K`` solved by ``K_next``."""
+        if self.full_rank_F:
+            entry = self._bentry(K, Q)
+            res = (entry[2] @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - entry[3]
+            return torch.linalg.vector_norm(res, dim=-1) / \
+                torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         A, r = self.matrices(K, Q)
         A_bot, r_bot = A[..., self.f:, :], r[..., self.f:]
-        if not self.full_rank_F:
-            U0t = self.U0.transpose(-1, -2)
-            A_bot = torch.cat([U0t @ A[..., :self.f, :], A_bot], -2)
-            r_bot = torch.cat([(U0t @ r[..., :self.f, None]).squeeze(-1), r_bot], -1)
+        U0t = self.U0.transpose(-1, -2)
+        A_bot = torch.cat([U0t @ A[..., :self.f, :], A_bot], -2)
+        r_bot = torch.cat([(U0t @ r[..., :self.f, None]).squeeze(-1), r_bot], -1)
         res = (A_bot @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - r_bot
         return torch.linalg.vector_norm(res, dim=-1) / torch.linalg.vector_norm(r, dim=-1).clamp_min(1e-300)
 
@@ -376,22 +530,25 @@ class _Factored:
         camouflage columns projected out); ``start``: the condition estimate's random start (see
         :func:`_cond_estimate`)."""
         p, f = self.p, self.f
-        entry = self._entry(K0.detach(), Q.detach())
-        A = entry[2].detach()
-        RD = self.RD.detach()
+        RD = _nograd(self.RD)
         if not self.use_psi:
             # G = [R_D[:, :p], A] has zeros below row p in its first p columns (R_D is upper triangular), so its
             # triangular factor is [[R_D[:p, :p], A[:p]], [0, qr(A[p:])]]: only the (d - p) x nm block is
             # factored (d - p = p + nm >= nm rows). A[p:] is the first iteration's K-problem (f = p): its
             # Householder factor is kept for it (used only when the fixed block is regular).
-            hh2, tau2 = torch.geqrf(A[..., p:, :])
-            if not A.requires_grad:
+            entry = self._bentry(_nograd(K0), _nograd(Q))
+            A_bot = _nograd(entry[2])
+            hh2, tau2 = torch.geqrf(_nograd(entry[4]["aug"]))
+            if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
-            R2 = torch.where(_upper_mask(A.shape[-1], hh2.device), hh2[..., :A.shape[-1], :], 0.0)
-            top = torch.cat([RD[..., :p, :p], A[..., :p, :]], -1)
+            nm = A_bot.shape[-1]
+            R2 = hh2[..., :nm, :nm].mT.tril().mT
+            A_top = self._kcols(_nograd(entry[5]), _nograd(self.C_Ut), _nograd(self.Wm_t), self.m, self.n, p)
+            top = torch.cat([RD[..., :p, :p], A_top], -1)
             bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
             RG = torch.cat([top, bot], -2)
         else:
+            A = self._entry(K0.detach(), Q.detach())[2].detach()
             G = torch.cat([RD[..., :, :p], A], -1)
             Uz, sz, _ = torch.linalg.svd(RD[..., :, p:f], full_matrices=False)
             Uz = Uz * (sz > self.rank_rtol * sz[..., :1]).to(sz.dtype).unsqueeze(-2)
@@ -429,7 +586,8 @@ class _Factored:
         ``(*b, rows of D)``: the standard normal draw, when the caller has drawn it (a chunked batch)."""
         n, p, f = self.n, self.p, self.f
         iab, half = _sym_gather(n, K.device, K.dtype)
-        RK = self.R @ K_prev
+        entry = self._bentry(K_prev, Q)
+        RK = entry[5]                                                             # R K_prev
         X = Q + K_prev.transpose(-1, -2) @ RK - 2 * RK.transpose(-1, -2) @ K
         w_xx = (X + X.transpose(-1, -2)).flatten(-2)[..., iab] * half
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
@@ -441,11 +599,11 @@ class _Factored:
         e = eta.unsqueeze(-1) * sd * noise
         hh, tau = self.householder
         shape = e.shape[:-1]
-        hh = hh.detach().expand(*shape, *hh.shape[-2:])
-        tau = tau.detach().expand(*shape, tau.shape[-1])
+        hh, tau = _nograd(hh), _nograd(tau)
+        if hh.shape[:-2] != shape:
+            hh, tau = hh.expand(*shape, *hh.shape[-2:]), tau.expand(*shape, tau.shape[-1])
         g = torch.ormqr(hh, tau, e.unsqueeze(-1), left=True, transpose=True)[..., :self.d, :]   # Q_D' e
-        entry = self._entry(K_prev, Q)
-        dk = self._solve_bot(entry[2][..., f:, :], g[..., f:, :], entry[4]).squeeze(-1)
+        dk = self._solve_bot(entry[2], g[..., f:, :], entry[4]).squeeze(-1)
         return torch.linalg.vector_norm(dk, dim=-1) / torch.linalg.matrix_norm(K).clamp_min(1e-300)
 
 
@@ -585,8 +743,30 @@ def _factor(data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rto
     return _Factored(data, R, algorithm, batch, rank_rtol)
 
 
-_MASKS: dict = {}
 _GATHER: dict = {}
+_SYMW: dict = {}
+
+
+def _nograd(z: torch.Tensor) -> torch.Tensor:
+    """``z.detach()``, or ``z`` itself when it does not require grad (one call less)."""
+    return z.detach() if z.requires_grad else z
+
+
+def _cache_key(K: torch.Tensor, Q: torch.Tensor):
+    """Key of the per-``K`` cache entries: storage, layout and version counter of ``K`` and ``Q``; ``None``
+    (never a hit) when either is an inference tensor (made under ``torch.inference_mode``), which has no version
+    counter, so an in-place change of it could not be detected."""
+    if K.is_inference() or Q.is_inference():
+        return None
+    return (K.data_ptr(), K.shape, K.stride(), K._version, Q.data_ptr(), Q.shape, Q.stride(), Q._version)
+
+
+def _sym_weights_cached(n: int, dtype, device) -> torch.Tensor:
+    """:func:`~arrl_torch.linalg.sym_weights` (cached per size, dtype and device; never written to)."""
+    key = (n, dtype, str(device))
+    if key not in _SYMW:
+        _SYMW[key] = sym_weights(n, dtype=dtype, device=device)
+    return _SYMW[key]
 
 
 def _sym_gather(n: int, device, dtype):
@@ -598,48 +778,55 @@ def _sym_gather(n: int, device, dtype):
     return _GATHER[key]
 
 
-def _upper_mask(d: int, device) -> torch.Tensor:
-    """``(d, d)`` bool mask of the upper triangle (cached per size and device)."""
-    key = (d, str(device))
-    if key not in _MASKS:
-        _MASKS[key] = torch.ones(d, d, dtype=torch.bool, device=device).triu()
-    return _MASKS[key]
+_START: dict = {}
 
 
-def _cond_start(batch, q: int, dtype, device) -> torch.Tensor:
-    """The random start ``(*batch, q, 1)`` of :func:`_cond_estimate` (a fixed seed: reproducible estimates)."""
-    g = torch.Generator(device=device).manual_seed(2024)
-    return torch.randn(*batch, q, 1, generator=g, dtype=dtype, device=device)
+def _cond_start(shape, q: int, dtype, device) -> torch.Tensor:
+    """The fixed random start ``(*shape, q, 1)`` of :func:`_cond_estimate` (seed 2024; cached, never written to)."""
+    key = (tuple(shape), q, dtype, str(device))
+    if key not in _START:
+        g = torch.Generator(device=device).manual_seed(2024)
+        _START[key] = torch.randn(*shape, q, 1, generator=g, dtype=dtype, device=device)
+        if len(_START) > 64:
+            _START.pop(next(iter(_START)))
+    return _START[key]
 
 
 def _cond_estimate(Rt: torch.Tensor, iters: int = 8, start: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
-    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the
-    default 8 steps within 3e-4 of the exact value on the iteration matrices of the benchmark and the consensus
-    network, 1e-6 with 12); ``inf`` for a zero on the diagonal."""
+    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the default 8 steps within 3e-4 of the exact
+    value on the iteration matrices of the benchmark and the consensus network, 1e-6 with 12); ``inf`` for a zero
+    on the diagonal."""
     q = Rt.shape[-1]
     # (``start``: the slice of a larger batch's start, for a chunk of that batch, see _Chunked)
     x = _cond_start(Rt.shape[:-2], q, Rt.dtype, Rt.device) if start is None else start
     y = x
     x = x.transpose(-1, -2)      # the power iteration on R'R runs on row vectors (x' R' R: faster batched products)
     singular = (Rt.diagonal(dim1=-2, dim2=-1) == 0).any(-1)
-    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: the iterates are normalised only
-    # every third step (the directions are those of the step-by-step normalised iteration). An overflow
-    # (sigma_min below ~1e-50 of sigma_max) gives inf, which the callers treat as singular and check exactly.
+    # Scaled to a largest entry of one, so that sigma_max lies in [1, q]: x grows by at most q^2 per step and is
+    # normalised once, at the end; y (growing by 1 / sigma_min^2) every third step (the directions are those of
+    # the step-by-step normalised iteration). An overflow (sigma_min below ~1e-50 of sigma_max) gives inf, which
+    # the callers treat as singular and check exactly. (x never shrinks, sigma_max >= 1, and y grows,
+    # sigma_min <= 1: their norms are never zero.)
     scale = Rt.abs().amax((-2, -1), keepdim=True)
-    Rt = Rt / torch.where(scale > 0, scale, torch.ones_like(scale))
-    Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt)
+    Rt = Rt / scale.masked_fill(scale == 0, 1.0)
+    any_singular = bool(singular.any())
+    Rs = torch.where(singular[..., None, None], torch.eye(q, dtype=Rt.dtype, device=Rt.device), Rt) \
+        if any_singular else Rt
     Rh, Rsh = Rt.transpose(-1, -2), Rs.transpose(-1, -2)
     for i in range(iters):
         x = (x @ Rh) @ Rt
         y = torch.linalg.solve_triangular(Rs, torch.linalg.solve_triangular(Rsh, y, upper=False), upper=True)
         if i % 3 == 2 or i == iters - 1:
-            x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
-            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True).clamp_min(1e-300)
+            y = y / torch.linalg.vector_norm(y, dim=-2, keepdim=True)
+    x = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True)
     smax = torch.linalg.vector_norm(x @ Rh, dim=(-2, -1))
-    smin = 1.0 / torch.linalg.vector_norm(torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
-    cond = smax / smin
-    return torch.where(torch.isfinite(cond) & ~singular, cond, torch.full_like(cond, float("inf")))
+    # 1 / sigma_min = || Rs^-T y ||
+    cond = smax * torch.linalg.vector_norm(
+        torch.linalg.solve_triangular(Rsh, y, upper=False), dim=(-2, -1))
+    if not any_singular:
+        return cond.nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)
+    return torch.where(torch.isfinite(cond) & ~singular, cond, math.inf)
 
 
 def _validate(data: IntervalData, Q, R, K0, algorithm):
@@ -660,6 +847,53 @@ def _validate(data: IntervalData, Q, R, K0, algorithm):
         K0 = torch.zeros(m, n, dtype=dtype, device=device)
     K0 = as_matrix(K0, "K0", m, n, dtype=dtype, device=device)
     return Q, R, K0
+
+
+def _validate_fast(data, Q, R, K0, algorithm):
+    """:func:`_validate` for unbatched weights in a few calls: every finiteness test as one sum of sums (a NaN or
+    infinite entry makes it non-finite), the symmetry and definiteness tests of ``Q`` and ``R`` (the same
+    quantities as :func:`~arrl_torch._checks.check_symmetric` and ``check_definite``) read in one synchronisation.
+    Returns ``(Q, R, K0, smallest eigenvalue of Q)`` when every check passes, ``None`` otherwise (or for batched
+    weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order."""
+    from ._checks import DEFINITENESS_RTOL, SYMMETRY_RTOL, _DATA_CORE, check_scalar
+    if algorithm not in ALGORITHMS or not isinstance(data, IntervalData):
+        return None
+    if algorithm == "alg2" and data.Ixpsi is None:
+        return None
+    try:
+        if getattr(data, "T", None) is not None:
+            check_scalar(data.T, "data.T", positive=True)
+        n, m = data.n, data.m
+        dtype, device = data.Ixx.dtype, data.Ixx.device
+        Q = as_tensor(Q, "Q", dtype=dtype, device=device)
+        R = as_tensor(R, "R", dtype=dtype, device=device)
+        if Q.shape != (n, n) or R.shape != (m, m):
+            return None
+        K0 = torch.zeros(m, n, dtype=dtype, device=device) if K0 is None else \
+            as_tensor(K0, "K0", dtype=dtype, device=device)
+        if K0.dim() < 2 or K0.shape[-2:] != (m, n):
+            return None
+        zs = [getattr(data, f, None) for f in _DATA_CORE] + [Q, R, K0]
+        total = torch.stack([_nograd(z).sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
+        if not math.isfinite(float(total)):
+            return None
+        Qd, Rd = Q.detach(), R.detach()
+        eQ, eR = torch.linalg.eigvalsh(Qd), torch.linalg.eigvalsh(Rd)
+        dims = (-2, -1)
+        vals = torch.stack([torch.linalg.vector_norm(Qd - Qd.transpose(-1, -2), dim=dims),
+                            torch.linalg.vector_norm(Qd, dim=dims),
+                            torch.linalg.vector_norm(Rd - Rd.transpose(-1, -2), dim=dims),
+                            torch.linalg.vector_norm(Rd, dim=dims), eQ[0], eQ[-1], eR[0], eR[-1]]).tolist()
+    except (TypeError, ValueError, RuntimeError, ParameterError):
+        return None
+    aq, sq, ar, sr, q_lo, q_hi, r_lo, r_hi = vals
+    if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
+        return None
+    tol_q = DEFINITENESS_RTOL * max(max(abs(q_lo), abs(q_hi)), 1e-300)
+    tol_r = DEFINITENESS_RTOL * max(max(abs(r_lo), abs(r_hi)), 1e-300)
+    if q_lo < -tol_q * 1e3 or not (r_lo > tol_r):
+        return None
+    return Q, R, K0, q_lo
 
 
 def _indices(mask: torch.Tensor) -> list:
@@ -842,7 +1076,12 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     StabilityError
         ``K0`` (or an iterate) does not stabilise the plant, detected from the data.
     """
-    Q, R, K0 = _validate(data, Q, R, K0, algorithm)
+    fast = _validate_fast(data, Q, R, K0, algorithm)
+    if fast is None:
+        Q, R, K0 = _validate(data, Q, R, K0, algorithm)
+        q_min = None
+    else:
+        Q, R, K0, q_min = fast
     max_iter = check_count(max_iter, "max_iter")
     grad_steps = check_count(grad_steps, "grad_steps", minimum=0)
     if not (accuracy_tol > 0):
@@ -925,7 +1164,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                       f"{_where(conds > COND_WARN)}; K loses about log10(cond) digits of the data's accuracy. "
                       f"A probe covering the plant's time scales, longer intervals or scaled states help",
                       ConditioningWarning, stacklevel=2)
-    q_definite = bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
+    q_definite = q_min > 0 if q_min is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(z, torch.Tensor) and z.requires_grad
         for z in (data.dxx, data.Ixx, data.Ixu, data.Ixpsi, Q, R, K0))
@@ -936,19 +1175,27 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             ". Note: these data carry a camouflage record, which algorithm='alg1' ignores; "
             "use algorithm='reduced' or 'alg2'")
     Ks, Ps = [K0.detach()], []
-    el_conv = torch.zeros(batch, dtype=torch.bool, device=K0.device)
+    # (unbatched: the per-element convergence flag is a Python bool until the loop ends)
+    flat = len(batch) == 0
+    el_conv = False if flat else torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
         for it in range(1, max_iter + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
-            Ks.append(K.detach())
-            Ps.append(P.detach())
+            Ks.append(_nograd(K))
+            Ps.append(_nograd(P))
             if P_prev is not None:
                 # (a NaN entry makes d_el and delta NaN: every comparison below is then false, as for inf)
-                d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
-                delta = float(d_el.max())
-                el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                if flat:
+                    # both norms in one reduction, one synchronisation
+                    num, den = torch.linalg.vector_norm(torch.stack((P - P_prev, P)), dim=(-2, -1)).tolist()
+                    delta = num / max(den, 1e-300)
+                    el_conv = delta < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                else:
+                    d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
+                    delta = float(d_el.max())
+                    el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
                 # Converged, or stalled at the data's precision floor (Newton's quadratic decrease has
                 # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
                 # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
@@ -957,7 +1204,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                 if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
                                                           or (theta < 1 and theta / (1 - theta) * delta < tol))):
                     converged = True
-                    el_conv = torch.ones_like(el_conv)
+                    el_conv = True if flat else torch.ones_like(el_conv)
                     break
                 delta_prev = delta
             P_prev = P
@@ -965,10 +1212,10 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     # messages are those of a check after each iteration (the first offending k is reported), the iterations
     # after it only cost time. A non-finite P_k counts as not positive definite.
     P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
-    fin = torch.isfinite(P_hist).flatten(-2).all(-1)
-    all_fin = bool(fin.all())
-    eye_n = torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)
-    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(fin[..., None, None], P_hist, eye_n))
+    all_fin = bool(torch.isfinite(P_hist).all())
+    fin = None if all_fin else torch.isfinite(P_hist).flatten(-2).all(-1)
+    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
+        fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
     lo, hi = ev[..., 0], ev[..., -1].abs()
     bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
     if not all_fin:
@@ -997,8 +1244,10 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                 if bool(b.any()):
                     _raise_pd(raw0 if k == 0 else b, lo[..., k], k, hint)
         pd_ok = ~torch.stack(bad, -1).any(-1)
+        if flat:
+            pd_ok = bool(pd_ok)
     else:
-        pd_ok = torch.ones(batch, dtype=torch.bool, device=K0.device)
+        pd_ok = True if flat else torch.ones(batch, dtype=torch.bool, device=K0.device)
     if needs_grad:
         K = K.detach()
         for j in range(max(grad_steps, 1)):
@@ -1006,31 +1255,36 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     else:
         with torch.no_grad():
             rel = fd.residual(K_in, Qd, K)
-    rel = rel.detach()
-    finite = torch.isfinite(K.detach()).flatten(-2).all(-1) & torch.isfinite(rel)
+    rel = _nograd(rel)
+    if flat:
+        return _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged, el_conv, pd_ok, stab,
+                            estimate_error, data_err, accuracy_tol, check_stability, what, cond, rank, required,
+                            algorithm, rank_rtol)
+    finite = torch.isfinite(_nograd(K)).flatten(-2).all(-1) & torch.isfinite(rel)
     est = None
     if estimate_error:
         with torch.no_grad():
             eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
             if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
                 gen = torch.Generator(device=K.device).manual_seed(12345)
-                est = ERROR_SAFETY * fd.first_order_error(K_in.detach(), K.detach(), P.detach(),
-                                                          None if BtP is None else BtP.detach(), Qd.detach(),
+                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
+                                                          None if BtP is None else _nograd(BtP), _nograd(Qd),
                                                           eta, gen)
             else:
                 est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, batch, rank_rtol)
             est = torch.where(finite, est, torch.full_like(est, float("inf")))
-    ok = pd_ok & el_conv & finite
+    ok = valid = pd_ok & el_conv & finite
     if est is not None:
-        inaccurate = ok & ~(est <= accuracy_tol)
+        accurate = est <= accuracy_tol
+        inaccurate = valid & ~accurate
         if bool(inaccurate.any()):
             warnings.warn(f"{what}: the estimated relative error of K is {float(est[inaccurate].max()):.1e} > "
                           f"accuracy_tol={accuracy_tol:.0e}{_where(inaccurate)} (data error about "
                           f"{float(eta.max()):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
                           f"default, chosen from the probe's band), a probe band matched to the plant, or more "
                           f"intervals", AccuracyWarning, stacklevel=2)
-        ok = ok & (est <= accuracy_tol)
-    not_ok = ~(pd_ok & el_conv & finite)
+        ok = valid & accurate
+    not_ok = ~valid
     if bool(not_ok.any()) and not check_stability:
         warnings.warn(f"{what}: the result is not valid{_where(not_ok)}: some P_k was not positive definite, "
                       f"the iteration did not converge or K is not finite there (LearnResult.ok)",
@@ -1040,6 +1294,54 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                        iterations=it, converged=converged, residual=rel, rank=rank,
                        required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est, ok=ok,
                        element_converged=el_conv, stability=stab)
+
+
+def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged, el_conv, pd_ok, stab,
+                 estimate_error, data_err, accuracy_tol, check_stability, what, cond, rank, required, algorithm,
+                 rank_rtol) -> LearnResult:
+    """The end of :func:`learn` for one unbatched problem (``el_conv``, ``pd_ok`` Python bools): the same error
+    estimate, flags and warnings as the batched code, with the finiteness of ``K`` and the residual and the
+    estimate read in one synchronisation (a finite sum of ``K`` proves every entry finite; otherwise the entries
+    are tested)."""
+    eta = None
+    if estimate_error:
+        with torch.no_grad():
+            eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
+            if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
+                gen = torch.Generator(device=K.device).manual_seed(12345)
+                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
+                                                          None if BtP is None else _nograd(BtP), _nograd(Q),
+                                                          eta, gen)
+            else:
+                est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, (), rank_rtol)
+        k_sum, rel_v, est_v = torch.stack((_nograd(K).sum(), rel, est)).tolist()
+    else:
+        est = None
+        k_sum, rel_v = torch.stack((_nograd(K).sum(), rel)).tolist()
+    finite = math.isfinite(rel_v) and (math.isfinite(k_sum) or bool(torch.isfinite(_nograd(K)).all()))
+    valid = pd_ok and el_conv and finite
+    ok = valid
+    if est is not None:
+        if not finite:
+            est, est_v = torch.full_like(est, float("inf")), math.inf
+        accurate = est_v <= accuracy_tol
+        if valid and not accurate:
+            warnings.warn(f"{what}: the estimated relative error of K is {est_v:.1e} > "
+                          f"accuracy_tol={accuracy_tol:.0e} (data error about "
+                          f"{float(eta):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
+                          f"default, chosen from the probe's band), a probe band matched to the plant, or more "
+                          f"intervals", AccuracyWarning, stacklevel=3)
+        ok = valid and accurate
+    if not valid and not check_stability:
+        warnings.warn(f"{what}: the result is not valid: some P_k was not positive definite, "
+                      f"the iteration did not converge or K is not finite there (LearnResult.ok)",
+                      AccuracyWarning, stacklevel=3)
+    device = K.device
+    return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
+                       iterations=it, converged=converged and pd_ok and finite, residual=rel, rank=rank,
+                       required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est,
+                       ok=torch.tensor(ok, device=device), element_converged=torch.tensor(el_conv, device=device),
+                       stability=stab)
 
 
 def learn_alg1(data, Q, R, K0=None, **kw) -> LearnResult:
