@@ -12,6 +12,9 @@ shared machine) slows both sides alike and cancels in the ratio; the n <= 16 cas
 repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best. Single-threaded (the
 default) these comparisons are timed in the process's CPU time, so that a call descheduled midway on a loaded
 machine (the longer side more often) does not bias the ratio; with ``--threads`` > 1, in wall time.
+The per-iteration comparison calls each side 7 times in a row per round (the iterations of one learn at
+n = 16) and keeps the best mean: an iteration of a solve follows the previous iteration, with the solver's
+constants still in the cache, not the other side's work.
 The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
 forming the K-problem with its right-hand side appended and one bare least-squares solve of it (one Householder
 QR of ``[A, r]``, whose last column is ``Q'r``, and a triangular solve),
@@ -51,6 +54,8 @@ from arrl_torch.linalg import sym_to_full, sym_weights, vec  # noqa: E402
 from arrl_torch.systems.random import random_stable_matrices  # noqa: E402
 
 T = torch.float64
+# Calls in a row per timed block of bench_iterations: the iterations of one learn at n = 16 (7).
+ITERATIONS_PER_BLOCK = 7
 
 
 def best_of(fn, repeat):
@@ -63,11 +68,12 @@ def best_of(fn, repeat):
     return best, out
 
 
-def best_of_each(fns, repeat):
-    """Interleaved timing: ``repeat`` rounds, each calling every function of the dict ``fns`` once in turn
-    (A, B, A, B, ...). Returns ``{name: (smallest time (s), last result)}``: a slow stretch of the machine hits
-    every function in the same rounds, so ratios of the best times do not see the drift. Timed in CPU time of
-    the process when single-threaded (the default), else wall time."""
+def best_of_each(fns, repeat, block=1):
+    """Interleaved timing: ``repeat`` rounds, each calling every function of the dict ``fns`` in turn
+    (A, B, A, B, ...), ``block`` times in a row. Returns ``{name: (smallest time per call (s), last result)}``,
+    the time per call being the mean over its block: a slow stretch of the machine hits every function in the
+    same rounds, so ratios of the best times do not see the drift. Timed in CPU time of the process when
+    single-threaded (the default), else wall time."""
     # Single-threaded, the process's CPU time is the time of the work itself: on a loaded machine a call that is
     # descheduled midway (a 7 ms learn usually is, at a load of 4 on 2 cores) does not count the wait. With a
     # thread pool, CPU time would add the threads up, so wall time.
@@ -77,8 +83,9 @@ def best_of_each(fns, repeat):
     for _ in range(repeat):
         for k, fn in fns.items():
             t = clock()
-            outs[k] = fn()
-            best[k] = min(best[k], clock() - t)
+            for _ in range(block):
+                outs[k] = fn()
+            best[k] = min(best[k], (clock() - t) / block)
     return {k: (best[k], outs[k]) for k in fns}
 
 
@@ -114,9 +121,13 @@ def bench_iterations(sizes, substeps, repeat):
         t_setup, fac = best_of(lambda: _Factored(data, R, "alg1"), max(1, repeat // 2))
         # A fresh K each call: the factored solver keeps the matrices and their factorisation at the last K,
         # which a repeated call at the same K would reuse (not an iteration).
-        # Interleaved (factored, re-formed, factored, ...): the machine's drift cancels in the ratio.
+        # Interleaved (factored, re-formed, factored, ...): the machine's drift cancels in the ratio. Each side runs
+        # ITERATIONS_PER_BLOCK calls in a row (the iterations of one solve), timed as their mean: an iteration
+        # inside a solve follows another iteration, not the other side's work, which evicts its constants from
+        # the cache (a single call after the re-formed iteration measured about 0.12 ms slower at n = 16).
         tm = best_of_each({"fact": lambda: fac.step(K0.clone(), Q),
-                           "ref": lambda: reformed_iteration(data, Q, R, K0)}, 3 * repeat if n <= 16 else repeat)
+                           "ref": lambda: reformed_iteration(data, Q, R, K0)}, 3 * repeat if n <= 16 else repeat,
+                          block=ITERATIONS_PER_BLOCK)
         t_fact, t_ref = tm["fact"][0], tm["ref"][0]
         row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, reformed_iteration_s=t_ref,
                    factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact)
