@@ -57,7 +57,8 @@ def share_mathtext_cache() -> bool:
     cls = mathtext.MathTextParser
     if getattr(cls, "_arrl_shared_cache", False):
         return True
-    parse = getattr(getattr(cls, "_parse_cached", None), "__wrapped__", None)
+    original = getattr(cls, "_parse_cached", None)
+    parse = getattr(original, "__wrapped__", None)
     if parse is None:
         return False
     parsers = {}
@@ -70,6 +71,7 @@ def share_mathtext_cache() -> bool:
         parsers.setdefault(self._output_type, self)
         return shared(self._output_type, s, dpi, prop, antialiased, load_glyph_flags)
 
+    cls._arrl_unshared_parse_cached = original      # matplotlib's own (for a test that compares the two)
     cls._parse_cached = _parse_cached
     cls._arrl_shared_cache = True
     return True

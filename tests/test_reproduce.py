@@ -116,7 +116,9 @@ def test_shared_mathtext_cache_writes_the_same_png_bytes(tmp_path, monkeypatch):
     import numpy as np
     from matplotlib import mathtext
     import _plots
-    monkeypatch.setattr(mathtext.MathTextParser, "_parse_cached", mathtext.MathTextParser._parse_cached)
+    # matplotlib's own cache, also when an earlier test of this process installed the shared one
+    own = getattr(mathtext.MathTextParser, "_arrl_unshared_parse_cached", mathtext.MathTextParser._parse_cached)
+    monkeypatch.setattr(mathtext.MathTextParser, "_parse_cached", own)
     monkeypatch.setattr(mathtext.MathTextParser, "_arrl_shared_cache", False, raising=False)
 
     def png():
