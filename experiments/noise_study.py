@@ -325,8 +325,11 @@ def target_summary(rows) -> dict:
     """The best points at the target noise level (<= 10 s, Algorithm 1) and the plain LS in the paper's setting."""
     cand = [r for r in rows if r["sigma_rel"] == TARGET["sigma_rel"] and r["exploration_s"] <= TARGET[
         "max_exploration_s"] and r["algorithm"] == "alg1"]
-    best = {est: min((r for r in cand if r["estimator"] == est), key=lambda r: r["median_rel_error"], default=None)
-            for est in ("ls", "robust")}
+    # Medians equal to 10 significant digits are a tie (two designs can give the same estimate up to rounding, which
+    # then decided the pick): the shorter exploration, then the fewer intervals, wins it.
+    def rank(r):
+        return float(f"{r['median_rel_error']:.10g}"), r["exploration_s"], r["n_intervals"]
+    best = {est: min((r for r in cand if r["estimator"] == est), key=rank, default=None) for est in ("ls", "robust")}
     paper = [r for r in rows if r["algorithm"] == "alg1" and r["estimator"] == "ls" and r["sigma_rel"] == TARGET[
         "sigma_rel"] and r["interval_s"] == 0.01 and r["exploration_s"] == 2.0]
     return dict(TARGET, best_robust=best["robust"], best_ls=best["ls"], ls_paper_setting=paper[0] if paper else None,
