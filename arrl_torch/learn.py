@@ -794,9 +794,9 @@ def _cond_start(shape, q: int, dtype, device) -> torch.Tensor:
 
 def _cond_estimate(Rt: torch.Tensor, iters: int = 8, start: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Condition number ``(*b,)`` of the upper triangular ``Rt : (*b, q, q)`` by power iteration on ``Rt'Rt``
-    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the default 8 steps within 3e-4 of the exact
-    value on the iteration matrices of the benchmark and the consensus network, 1e-6 with 12); ``inf`` for a zero
-    on the diagonal."""
+    and inverse power iteration (triangular solves): a lower bound, usually within a factor of two (with the
+    default 8 steps within 3e-4 of the exact value on the iteration matrices of the benchmark and the consensus
+    network, 1e-6 with 12); ``inf`` for a zero on the diagonal."""
     q = Rt.shape[-1]
     # (``start``: the slice of a larger batch's start, for a chunk of that batch, see _Chunked)
     x = _cond_start(Rt.shape[:-2], q, Rt.dtype, Rt.device) if start is None else start
@@ -1263,16 +1263,8 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     finite = torch.isfinite(_nograd(K)).flatten(-2).all(-1) & torch.isfinite(rel)
     est = None
     if estimate_error:
-        with torch.no_grad():
-            eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
-            if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
-                gen = torch.Generator(device=K.device).manual_seed(12345)
-                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
-                                                          None if BtP is None else _nograd(BtP), _nograd(Qd),
-                                                          eta, gen)
-            else:
-                est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, batch, rank_rtol)
-            est = torch.where(finite, est, torch.full_like(est, float("inf")))
+        eta, est = _error_estimate(data, R, Q, Qd, K, K_in, P, BtP, fd, rel, data_err, algorithm, batch, rank_rtol)
+        est = torch.where(finite, est, torch.full_like(est, float("inf")))
     ok = valid = pd_ok & el_conv & finite
     if est is not None:
         accurate = est <= accuracy_tol
@@ -1296,6 +1288,21 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                        element_converged=el_conv, stability=stab)
 
 
+def _error_estimate(data, R, Q, Qd, K, K_in, P, BtP, fd, rel, data_err, algorithm, batch, rank_rtol):
+    """The data error ``eta`` (*b,) (the relative residual, at least ``data_err``) and the estimated relative
+    error ``(*b,)`` of ``K`` (:data:`ERROR_SAFETY` times the first-order estimate from the one data QR, or the
+    perturbed re-solve when that is unavailable); ``Qd`` is ``Q`` as the iteration used it."""
+    with torch.no_grad():
+        eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
+        if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
+            gen = torch.Generator(device=K.device).manual_seed(12345)
+            est = fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P), None if BtP is None else _nograd(BtP),
+                                       _nograd(Qd), eta, gen)
+        else:
+            est = _perturbed_error(data, R, Q, K, algorithm, eta, batch, rank_rtol)
+    return eta, ERROR_SAFETY * est
+
+
 def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged, el_conv, pd_ok, stab,
                  estimate_error, data_err, accuracy_tol, check_stability, what, cond, rank, required, algorithm,
                  rank_rtol) -> LearnResult:
@@ -1305,15 +1312,7 @@ def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged
     are tested)."""
     eta = None
     if estimate_error:
-        with torch.no_grad():
-            eta = torch.clamp(torch.nan_to_num(rel, nan=1.0), min=data_err)
-            if fd.full_rank_F and fd.householder is not None and _FIRST_ORDER:
-                gen = torch.Generator(device=K.device).manual_seed(12345)
-                est = ERROR_SAFETY * fd.first_order_error(_nograd(K_in), _nograd(K), _nograd(P),
-                                                          None if BtP is None else _nograd(BtP), _nograd(Q),
-                                                          eta, gen)
-            else:
-                est = ERROR_SAFETY * _perturbed_error(data, R, Q, K, algorithm, eta, (), rank_rtol)
+        eta, est = _error_estimate(data, R, Q, Q, K, K_in, P, BtP, fd, rel, data_err, algorithm, (), rank_rtol)
         k_sum, rel_v, est_v = torch.stack((_nograd(K).sum(), rel, est)).tolist()
     else:
         est = None
