@@ -275,7 +275,7 @@ class _Factored:
         of Algorithm 2, a rank-deficient fixed block, :meth:`matrices`)."""
         full = self.__dict__.get("_full_w")
         if full is None:
-            n, m, f, d = self.n, self.m, self.f, self.d
+            n, f, d = self.n, self.f, self.d
             batch = self.Wt.shape[:-2]
             Wr = torch.cat([self.Wt, self.Wb], -1)                                          # (*b, n^2, d)
             C_U = torch.cat([self.C_Ut.reshape(*self.C_Ut.shape[:-1], n, f),
@@ -584,7 +584,7 @@ class _Factored:
         drawn with its exact distribution (independent normal, variance ``eta^2 sum_j D_ij^2 w_j^2``) and
         ``Q_D' e`` is applied with the Householder reflectors of the one QR (no ``Q_D`` is formed). ``noise``
         ``(*b, rows of D)``: the standard normal draw, when the caller has drawn it (a chunked batch)."""
-        n, p, f = self.n, self.p, self.f
+        n, f = self.n, self.f
         iab, half = _sym_gather(n, K.device, K.dtype)
         entry = self._bentry(K_prev, Q)
         RK = entry[5]                                                             # R K_prev

@@ -347,8 +347,6 @@ def simulate(system, x0, *, dt: float = 0.01, n_samples: int = 200, substeps: Op
         psi = (camouflage(t) @ x.unsqueeze(-1)).squeeze(-1) if camouflage is not None else None
         return u, psi
 
-    has_psi = camouflage is not None
-
     if process_noise is not None:
         process_noise = as_tensor(process_noise, "process_noise", dtype=dtype, device=device)
         if process_noise.dim() < 2 or process_noise.shape[-2:] != (n_samples * substeps, n):
@@ -1410,7 +1408,7 @@ def _tile_integrals(maps: _BlockMaps, Y, U, K, W4, n: int, m: int):
 def _tiled_traj(system, x0, K, probe, camouflage, process_noise, t_grid, t0, dt, n_samples, substeps, integrals,
                 record_stages, omega) -> Trajectory:
     """:func:`simulate` by :func:`_simulate_tiled`, assembled into a Trajectory."""
-    n, m = system.n, system.m
+    m = system.m
     dtype, device = x0.dtype, x0.device
     h = dt / substeps
     shapes = [x0.shape[:-1]]

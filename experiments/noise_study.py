@@ -32,7 +32,6 @@ DIR/*.png; prints one PASS or FAIL line and exits non-zero when an acceptance ch
 from __future__ import annotations
 
 import functools
-import os
 import pathlib
 import sys
 import time

@@ -31,7 +31,6 @@ the problem is posed in scaled coordinates ``S z``, e.g. states divided by their
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from typing import Mapping, Optional
