@@ -981,6 +981,17 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
 # w f(t)) folded into one left factor. docs/theory.md, section 4.
 
 
+def _kept_buffers(work: dict, like: torch.Tensor) -> Callable:
+    """``buf(name, *shape)``: an uninitialised tensor of ``like``'s dtype and device, kept in ``work`` under
+    ``(name, shape)`` and returned again by later calls (the tiles' storage, allocated once per run)."""
+    def buf(name, *shape):
+        v = work.get((name, shape))
+        if v is None:
+            v = work[(name, shape)] = like.new_empty(shape)
+        return v
+    return buf
+
+
 def _trig_steps(w: torch.Tensor, count: int, buf: Optional[Callable] = None):
     """``cos(w i), sin(w i)`` for ``i < count``, ``w : (...)`` -> two ``(count, ...)`` (the steps lead, so every
     product below broadcasts over leading dims), from ``2 sqrt(count)`` cosines and sines: ``i = i0 + R i1`` and one
@@ -1008,11 +1019,7 @@ def _sines_on_grid(amp, freq, phase, t0: float, delta: float, G: int, J: int, wo
     nb, m, k = freq.shape
     A = -(-G // J)
 
-    def buf(name, *shape):
-        v = work.get((name, shape))
-        if v is None:
-            v = work[(name, shape)] = freq.new_empty(shape)
-        return v
+    buf = _kept_buffers(work, freq)
 
     ct, st = _trig_steps(freq * delta, J, buf)                                  # (J, nb, m, k)
     table = buf("table", nb, m, J, 2 * k)
@@ -1089,11 +1096,7 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
     out = _TileOutputs(False, Bt)
     work: dict = {}
 
-    def buf(name, *shape):
-        v = work.get((name, shape))
-        if v is None:
-            v = work[(name, shape)] = torch.empty(shape, dtype=dtype, device=device)
-        return v
+    buf = _kept_buffers(work, B)
 
     J = _SINE_TABLE
     for b0 in range(0, Bt, Bc):
