@@ -38,6 +38,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 
 from ._checks import (RankConditionError, ShapeError, StabilityError, as_matrix, as_tensor, check_count,
@@ -46,6 +47,7 @@ from .data import IntervalData
 from .linalg import _full_index, sym_pairs, sym_to_full, sym_weights, vec
 from .errors import AccuracyWarning, ConditioningError, ConditioningWarning, ParameterError
 from ._checks import broadcast_shapes
+from . import _single
 
 __all__ = ["LearnResult", "learn", "model_stability", "learn_alg1", "learn_alg2", "learn_arrl", "learn_unfactored", "ALGORITHMS"]
 
@@ -86,6 +88,9 @@ CHUNK_BYTES = 4 * 2 ** 20
 CHUNKING = True          # False: never chunk (the unchunked reference of tests and benchmarks)
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15
+# One unbatched float64 CPU problem of Algorithm 1 or the reduced ARRL outside autograd is solved through LAPACK
+# directly (arrl_torch._single) when it is regular; False: always the general (torch) path.
+SINGLE = True
 
 
 @dataclass
@@ -849,12 +854,14 @@ def _validate(data: IntervalData, Q, R, K0, algorithm):
     return Q, R, K0
 
 
-def _validate_fast(data, Q, R, K0, algorithm):
+def _validate_fast(data, Q, R, K0, algorithm, skip=()):
     """:func:`_validate` for unbatched weights in a few calls: every finiteness test as one sum of sums (a NaN or
     infinite entry makes it non-finite), the symmetry and definiteness tests of ``Q`` and ``R`` (the same
     quantities as :func:`~arrl_torch._checks.check_symmetric` and ``check_definite``) read in one synchronisation.
     Returns ``(Q, R, K0, smallest eigenvalue of Q)`` when every check passes, ``None`` otherwise (or for batched
-    weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order."""
+    weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order.
+    ``skip``: data fields whose finiteness the caller checks itself (the single-problem path checks the data matrix
+    it builds from them)."""
     from ._checks import DEFINITENESS_RTOL, SYMMETRY_RTOL, _DATA_CORE, check_scalar
     if algorithm not in ALGORITHMS or not isinstance(data, IntervalData):
         return None
@@ -873,20 +880,19 @@ def _validate_fast(data, Q, R, K0, algorithm):
             as_tensor(K0, "K0", dtype=dtype, device=device)
         if K0.dim() < 2 or K0.shape[-2:] != (m, n):
             return None
-        zs = [getattr(data, f, None) for f in _DATA_CORE] + [Q, R, K0]
+        zs = [getattr(data, f, None) for f in _DATA_CORE if f not in skip] + [Q, R, K0]
         total = torch.stack([_nograd(z).sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
         if not math.isfinite(float(total)):
             return None
-        Qd, Rd = Q.detach(), R.detach()
-        eQ, eR = torch.linalg.eigvalsh(Qd), torch.linalg.eigvalsh(Rd)
-        dims = (-2, -1)
-        vals = torch.stack([torch.linalg.vector_norm(Qd - Qd.transpose(-1, -2), dim=dims),
-                            torch.linalg.vector_norm(Qd, dim=dims),
-                            torch.linalg.vector_norm(Rd - Rd.transpose(-1, -2), dim=dims),
-                            torch.linalg.vector_norm(Rd, dim=dims), eQ[0], eQ[-1], eR[0], eR[-1]]).tolist()
-    except (TypeError, ValueError, RuntimeError, ParameterError):
+        # The n x n and m x m tests in NumPy (a microsecond a call, against torch's several; off a GPU, one copy
+        # each, as the one synchronisation they needed anyway).
+        Qn, Rn = Q.detach().cpu().numpy(), R.detach().cpu().numpy()
+        eQ, eR = np.linalg.eigvalsh(Qn), np.linalg.eigvalsh(Rn)
+        aq, sq = float(np.linalg.norm(Qn - Qn.T)), float(np.linalg.norm(Qn))
+        ar, sr = float(np.linalg.norm(Rn - Rn.T)), float(np.linalg.norm(Rn))
+        q_lo, q_hi, r_lo, r_hi = float(eQ[0]), float(eQ[-1]), float(eR[0]), float(eR[-1])
+    except (TypeError, ValueError, RuntimeError, ParameterError, np.linalg.LinAlgError):
         return None
-    aq, sq, ar, sr, q_lo, q_hi, r_lo, r_hi = vals
     if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
         return None
     tol_q = DEFINITENESS_RTOL * max(max(abs(q_lo), abs(q_hi)), 1e-300)
@@ -1010,6 +1016,23 @@ def _perturbed_error(data: IntervalData, R, Q, K, algorithm, eta, batch, rank_rt
     return torch.linalg.matrix_norm(Kp - K.detach()) / torch.linalg.matrix_norm(K.detach()).clamp_min(1e-300)
 
 
+_WHAT = {"alg1": "Algorithm 1", "alg2": "Algorithm 2", "reduced": "reduced ARRL"}
+_INVALID_MESSAGE = ("{what}: the result is not valid{where}: some P_k was not positive definite, the iteration did "
+                    "not converge or K is not finite there (LearnResult.ok)")
+
+
+def _cond_message(what: str, cond: float, where: str) -> str:
+    return (f"{what}: the iteration matrix at K0 has condition number {cond:.1e}{where}; K loses about "
+            f"log10(cond) digits of the data's accuracy. A probe covering the plant's time scales, longer intervals "
+            f"or scaled states help")
+
+
+def _accuracy_message(what: str, est: float, accuracy_tol: float, eta: float, cond: float, where: str = "") -> str:
+    return (f"{what}: the estimated relative error of K is {est:.1e} > accuracy_tol={accuracy_tol:.0e}{where} "
+            f"(data error about {eta:.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the default, "
+            f"chosen from the probe's band), a probe band matched to the plant, or more intervals")
+
+
 def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol: float = 1e-10,
           max_iter: int = 50, grad_steps: int = 2, check_stability: bool = True,
           rank_rtol: Optional[float] = None, accuracy_tol: float = ACCURACY_TOL,
@@ -1076,7 +1099,8 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     StabilityError
         ``K0`` (or an iterate) does not stabilise the plant, detected from the data.
     """
-    fast = _validate_fast(data, Q, R, K0, algorithm)
+    single = SINGLE and _single.candidate(data, algorithm)
+    fast = _validate_fast(data, Q, R, K0, algorithm, skip=_single.CHECKED[algorithm] if single else ())
     if fast is None:
         Q, R, K0 = _validate(data, Q, R, K0, algorithm)
         q_min = None
@@ -1092,6 +1116,15 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         rank_rtol = RANK_RTOL
     elif not (0 < rank_rtol < 1):
         raise ParameterError(f"rank_rtol: expected a float in (0, 1), got {rank_rtol!r}")
+    if single and fast is not None:
+        if _single.usable(Q, R, K0):
+            res = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,
+                                       rank_rtol=rank_rtol, accuracy_tol=accuracy_tol, estimate_error=estimate_error,
+                                       data_err=data_err, q_definite=q_min > 0, check_stability=check_stability)
+            if res is not None:
+                return res
+        # (the general path: with the data checks the fast validation left to the single-problem path)
+        Q, R, K0 = _validate(data, Q, R, K0, algorithm)
     n, m = data.n, data.m
     try:
         batch = broadcast_shapes(data.batch_shape, Q.shape[:-2], R.shape[:-2], K0.shape[:-2])
@@ -1105,8 +1138,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     ranks, cols, conds = fac.rank_check(K0, Q)
     rank, cond = int(ranks.min()), float(conds.max())
     required = p + n * m
-    what = {"alg1": "Algorithm 1", "alg2": "Algorithm 2", "reduced": "reduced ARRL"}[algorithm]
-    what = f"{what} (n={n}, m={m}, L={data.L} intervals)"
+    what = f"{_WHAT[algorithm]} (n={n}, m={m}, L={data.L} intervals)"
     stab = None
     if rank < required:
         s_data = torch.linalg.svdvals(fac.RD[..., :, fac.f:].detach())
@@ -1160,10 +1192,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             f"condition and {verdict}. Use a probe whose band covers the plant's time scales, longer intervals "
             f"T, scale the states to comparable size, or pass a smaller rank_rtol")
     if cond > COND_WARN:
-        warnings.warn(f"{what}: the iteration matrix at K0 has condition number {cond:.1e}"
-                      f"{_where(conds > COND_WARN)}; K loses about log10(cond) digits of the data's accuracy. "
-                      f"A probe covering the plant's time scales, longer intervals or scaled states help",
-                      ConditioningWarning, stacklevel=2)
+        warnings.warn(_cond_message(what, cond, _where(conds > COND_WARN)), ConditioningWarning, stacklevel=2)
     q_definite = q_min > 0 if q_min is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(z, torch.Tensor) and z.requires_grad
@@ -1270,17 +1299,12 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         accurate = est <= accuracy_tol
         inaccurate = valid & ~accurate
         if bool(inaccurate.any()):
-            warnings.warn(f"{what}: the estimated relative error of K is {float(est[inaccurate].max()):.1e} > "
-                          f"accuracy_tol={accuracy_tol:.0e}{_where(inaccurate)} (data error about "
-                          f"{float(eta.max()):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
-                          f"default, chosen from the probe's band), a probe band matched to the plant, or more "
-                          f"intervals", AccuracyWarning, stacklevel=2)
+            warnings.warn(_accuracy_message(what, float(est[inaccurate].max()), accuracy_tol, float(eta.max()),
+                                            cond, _where(inaccurate)), AccuracyWarning, stacklevel=2)
         ok = valid & accurate
     not_ok = ~valid
     if bool(not_ok.any()) and not check_stability:
-        warnings.warn(f"{what}: the result is not valid{_where(not_ok)}: some P_k was not positive definite, "
-                      f"the iteration did not converge or K is not finite there (LearnResult.ok)",
-                      AccuracyWarning, stacklevel=2)
+        warnings.warn(_INVALID_MESSAGE.format(what=what, where=_where(not_ok)), AccuracyWarning, stacklevel=2)
     converged = converged and bool((pd_ok & finite).all())
     return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
                        iterations=it, converged=converged, residual=rel, rank=rank,
@@ -1325,16 +1349,11 @@ def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged
             est, est_v = torch.full_like(est, float("inf")), math.inf
         accurate = est_v <= accuracy_tol
         if valid and not accurate:
-            warnings.warn(f"{what}: the estimated relative error of K is {est_v:.1e} > "
-                          f"accuracy_tol={accuracy_tol:.0e} (data error about "
-                          f"{float(eta):.1e}, condition number {cond:.1e}). Use more RK4 substeps (or the "
-                          f"default, chosen from the probe's band), a probe band matched to the plant, or more "
-                          f"intervals", AccuracyWarning, stacklevel=3)
+            warnings.warn(_accuracy_message(what, est_v, accuracy_tol, float(eta), cond), AccuracyWarning,
+                          stacklevel=3)
         ok = valid and accurate
     if not valid and not check_stability:
-        warnings.warn(f"{what}: the result is not valid: some P_k was not positive definite, "
-                      f"the iteration did not converge or K is not finite there (LearnResult.ok)",
-                      AccuracyWarning, stacklevel=3)
+        warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=3)
     device = K.device
     return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
                        iterations=it, converged=converged and pd_ok and finite, residual=rel, rank=rank,

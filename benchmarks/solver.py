@@ -16,11 +16,14 @@ The per-iteration comparison calls each side 7 times in a row per round (the ite
 n = 16) and keeps the best mean: an iteration of a solve follows the previous iteration, with the solver's
 constants still in the cache, not the other side's work.
 The ``floor_*`` entries are the limits of the ratios for a factored learner: the data QR plus, per iteration,
-forming the K-problem with its right-hand side appended and one bare least-squares solve of it (one Householder
-QR of ``[A, r]``, whose last column is ``Q'r``, and a triangular solve),
-with no rank check, error estimate, convergence test or validation (in the batch rows only the solve, so the
-batch floor is lower still). Iterations are always timed at a fresh ``K`` (the solver keeps the matrices and
-their factorisation at the last ``K``, which a repeated call at the same ``K`` would reuse).
+forming the K-problem with its right-hand side and one bare least-squares solve of it (for one problem on the CPU
+the single-problem solver's form: its changing rows stacked on the constant rows' triangular factor, one
+triangular-pentagonal QR and a triangular solve; in the batch rows the torch solver's Householder QR of
+``[A, r]``), with no back-substitution for ``P``, rank check, error estimate, convergence test or validation (in the
+batch rows only the solve, so the batch floor is lower still). The per-iteration rows also time the torch solver's
+iteration (``torch_iteration_s``: what a batch, autograd, float32 or a GPU runs). Iterations are always timed at
+a fresh ``K`` (the solvers keep the matrices and their factorisation at the last ``K``, which a repeated call at
+the same ``K`` would reuse).
 Both sides run single-threaded (torch and BLAS, ``--threads`` to change): the problems are small, and on a
 shared 2-core machine a thread pool mostly measures contention.
 """
@@ -42,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.linalg.lapack as lapack
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -49,6 +53,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from arrl_torch import (LinearSystem, SumOfSines, consensus_network, interval_data, learn,  # noqa: E402
                         paper_camouflage, simulate)
 from _bench import add_threads_argument, bench_provenance, load_check, set_threads  # noqa: E402
+from arrl_torch._single import Single  # noqa: E402
 from arrl_torch.learn import _Factored, _validate  # noqa: E402
 from arrl_torch.linalg import sym_to_full, sym_weights, vec  # noqa: E402
 from arrl_torch.systems.random import random_stable_matrices  # noqa: E402
@@ -118,21 +123,28 @@ def bench_iterations(sizes, substeps, repeat):
         A, B, data = make_data(n, m, seed=n, substeps=substeps)
         Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
         Q, R, K0 = _validate(data, Q, R, None, "alg1")
-        t_setup, fac = best_of(lambda: _Factored(data, R, "alg1"), max(1, repeat // 2))
-        # A fresh K each call: the factored solver keeps the matrices and their factorisation at the last K,
+        t_setup, sol = best_of(lambda: Single(data, R, "alg1"), max(1, repeat // 2))
+        fac = _Factored(data, R, "alg1")
+        Kn, Qn = K0.numpy(), Q.numpy()
+        # A fresh K each call: the factored solvers keep the matrices and their factorisation at the last K,
         # which a repeated call at the same K would reuse (not an iteration).
         # Interleaved (factored, re-formed, factored, ...): the machine's drift cancels in the ratio. Each side runs
         # ITERATIONS_PER_BLOCK calls in a row (the iterations of one solve), timed as their mean: an iteration
         # inside a solve follows another iteration, not the other side's work, which evicts its constants from
         # the cache (a single call after the re-formed iteration measured about 0.12 ms slower at n = 16).
-        tm = best_of_each({"fact": lambda: fac.step(K0.clone(), Q),
+        # "fact" is what learn runs for one float64 problem on the CPU (arrl_torch._single); "torch" the general
+        # solver's iteration (a batch, autograd, float32 or a GPU).
+        tm = best_of_each({"fact": lambda: sol.step(Kn.copy(), Qn),
+                           "torch": lambda: fac.step(K0.clone(), Q),
                            "ref": lambda: reformed_iteration(data, Q, R, K0)}, 3 * repeat if n <= 16 else repeat,
                           block=ITERATIONS_PER_BLOCK)
-        t_fact, t_ref = tm["fact"][0], tm["ref"][0]
-        row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, reformed_iteration_s=t_ref,
-                   factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact)
-        print(f"  n={n:3d} m={m:3d} L={data.L:5d}: factored {t_fact * 1e3:8.3f} ms/it, re-formed "
-              f"{t_ref * 1e3:8.3f} ms/it, speed-up {row['per_iteration_speedup']:6.1f}x (factor once "
+        t_fact, t_torch, t_ref = tm["fact"][0], tm["torch"][0], tm["ref"][0]
+        row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, torch_iteration_s=t_torch,
+                   reformed_iteration_s=t_ref, factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact,
+                   per_iteration_speedup_torch=t_ref / t_torch)
+        print(f"  n={n:3d} m={m:3d} L={data.L:5d}: factored {t_fact * 1e3:8.3f} ms/it (torch solver "
+              f"{t_torch * 1e3:.3f}), re-formed {t_ref * 1e3:8.3f} ms/it, speed-up "
+              f"{row['per_iteration_speedup']:6.1f}x ({row['per_iteration_speedup_torch']:.1f}x) (factor once "
               f"{t_setup * 1e3:.1f} ms)", flush=True)
         rows.append(row)
     return rows
@@ -196,36 +208,44 @@ def _bare_solve_aug(aug, nm):
     return torch.linalg.solve_triangular(hh[..., :nm, :nm], hh[..., :nm, nm:], upper=True)
 
 
+def _bare_solve_tp(sol, K, Q):
+    """The K-problem of the single-problem solver formed at ``K`` (its changing rows ``[X_k, r_k]``) and solved by one
+    triangular-pentagonal QR against the constant rows' factor and a triangular solve: that solver's own form of
+    the K-problem solve (no back-substitution for ``P``)."""
+    e = sol.entry(K, Q)
+    Ra = lapack.dtpqrt(0, sol.nb, sol.T0, e[1])[0]
+    return lapack.dtrtrs(Ra[:sol.nm, :sol.nm], Ra[:sol.nm, sol.nm])[0]
+
+
 def profile_learn(n, m, substeps, repeat):
-    """Where one learn's time goes at ``(n, m)`` (Algorithm 1): the data QR, the rank/condition check, one
-    iteration, the residual and the first-order error estimate, each its best of ``repeat`` rounds that call
-    every part in turn (interleaved, so the parts' ratios do not see the machine's drift)."""
+    """Where one learn's time goes at ``(n, m)`` (Algorithm 1, one float64 problem on the CPU: the single-problem
+    solver): the data QR, the setup, the rank/condition check, one iteration, the residual and the first-order
+    error estimate, each its best of ``repeat`` rounds that call every part in turn (interleaved, so the parts'
+    ratios do not see the machine's drift)."""
     A, B, data = make_data(n, m, seed=n, substeps=substeps)
     Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
     Q, R, K0 = _validate(data, Q, R, None, "alg1")
     D = torch.cat([data.dxx, data.Ixx, data.Ixu.flatten(-2)], -1)
+    sol = Single(data, R, "alg1")
+    Kn, Qn = K0.numpy(), Q.numpy()
+    P, K1 = sol.step(Kn.copy(), Qn)
     fac = _Factored(data, R, "alg1")
-    P, K1, _, _ = fac.step(K0.clone(), Q)
-    g = torch.Generator().manual_seed(0)
-    eta = torch.tensor(1e-9, dtype=T)
-    # The bare K-problem least squares of one iteration ((d - f) x nm Householder QR, Q'r, triangular solve), and
-    # the K-problem formed at a fresh K with its right-hand side appended ([A_bot, r_bot], (d - f) x (nm + 1)) and
-    # solved by one Householder QR and a triangular solve: with the data QR, the floor of any learner that
-    # factors the data once and forms and solves one such problem per iteration (no back-substitution for P, rank
-    # check, error estimate, convergence or definiteness test, validation).
-    A_bot = fac.matrices(K0, Q)[0][..., fac.f:, :]
+    # The K-problem formed at a fresh K and solved (one triangular-pentagonal QR and a triangular solve; the torch
+    # solver's form: [A_bot, r_bot], (d - f) x (nm + 1), one Householder QR): with the data QR, the floor of a learner
+    # that factors the data once and forms and solves one such problem per iteration (no back-substitution for P,
+    # rank check, error estimate, convergence or definiteness test, validation).
     # Every part with a fresh K each call (so the kept matrices and factorisations at the last K do not hide the
     # cost), all interleaved round by round (data QR, factor, rank check, ..., learn, data QR, ...): the
     # machine's drift hits every part alike and cancels in the ratios of the parts.
     parts = {
         "data_qr_s": lambda: torch.geqrf(D),
-        "factor_s": lambda: _Factored(data, R, "alg1"),
-        "rank_check_s": lambda: fac.rank_check(K0.clone(), Q),
-        "iteration_s": lambda: fac.step(K0.clone(), Q),
-        "residual_s": lambda: fac.residual(K0.clone(), Q, K1),
-        "error_estimate_s": lambda: fac.first_order_error(K1.clone(), K1, P, None, Q, eta, g),
-        "kproblem_solve_s": lambda: _bare_solve(A_bot),
-        "kproblem_form_solve_s": lambda: _bare_solve_aug(fac._bentry(K0.clone(), Q)[4]["aug"], n * m),
+        "factor_s": lambda: Single(data, R, "alg1"),
+        "rank_check_s": lambda: sol.rank_cond(Kn.copy(), Qn),
+        "iteration_s": lambda: sol.step(Kn.copy(), Qn),
+        "residual_s": lambda: sol.residual(Kn.copy(), Qn, K1),
+        "error_estimate_s": lambda: sol.first_order_error(K1.copy(), K1, P, Qn, 1e-9),
+        "kproblem_form_solve_s": lambda: _bare_solve_tp(sol, Kn.copy(), Qn),
+        "torch_kproblem_form_solve_s": lambda: _bare_solve_aug(fac._bentry(K0.clone(), Q)[4]["aug"], n * m),
         "learn_s": lambda: learn(data, Q, R, algorithm="alg1"),
     }
     with warnings.catch_warnings():

@@ -338,8 +338,9 @@ def test_batched_normal_equations_match_numpy_lstsq():
 
 @pytest.mark.parametrize("algorithm", ["alg1", "reduced", "alg2"])
 def test_unbatched_fast_path_equals_batched_path(consensus, algorithm):
-    # One unbatched problem runs the dedicated no-grad path (_step_flat, _validate_fast, one-sync convergence
-    # test); the same problem as a batch of one runs the general path. They must agree to rounding.
+    # One unbatched problem runs a dedicated no-grad path (Algorithm 1 and the reduced ARRL: the single-problem CPU
+    # solver, arrl_torch._single; Algorithm 2: _step_flat, one-sync convergence test); the same problem as a batch
+    # of one runs the general path. They must agree to rounding.
     _, s, _, _, nominal, camo = consensus
     data = nominal if algorithm == "alg1" else camo
     one = IntervalData(**{k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else v) for k, v in vars(data).items()})
