@@ -96,16 +96,17 @@ def _cond_start(q: int) -> np.ndarray:
 
 
 def cond_estimate(RG: np.ndarray, iters: int = 8) -> float:
-    """Condition number of the upper triangular ``RG : (q, q)`` (Fortran order): the power iteration of
-    :func:`arrl_torch.learn._cond_estimate` (the same start, steps and normalisations), ``inf`` for a zero
-    on the diagonal or an overflow."""
+    """Condition number of the upper triangular ``RG : (q, q)`` (Fortran order; scaled in place): the power
+    iteration of :func:`arrl_torch.learn._cond_estimate` (the same start, steps and normalisations), ``inf`` for a
+    zero on the diagonal or an overflow."""
     q = RG.shape[-1]
     if not np.all(np.diagonal(RG)):
         return math.inf
-    scale = np.abs(RG).max()
+    scale = max(float(RG.max()), -float(RG.min()))
     if not math.isfinite(scale):
         return math.inf
-    Rt = RG * (1.0 / scale) if scale != 1.0 else RG            # (Fortran order kept, as BLAS reads it)
+    Rt = RG
+    Rt *= 1.0 / scale
     x = y = _cond_start(q)
     # BLAS level 2 directly: x <- R'(R x), y <- R^-1 (R^-T y) (LAPACK's dtrtrs would first scan the diagonal)
     gemv, trsv = blas.dgemv, blas.dtrsv
