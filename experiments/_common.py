@@ -24,12 +24,14 @@ from arrl_torch.detect import ResidualDetector, SetPointDetector, add_measuremen
 from arrl_torch.metrics import detection_time
 
 __all__ = ["make_parser", "add_sweep_arguments", "importable", "prepare_out", "to_jsonable", "atomic_path", "write_text", "write_json", "Progress",
-           "pyplot", "add_threads_argument", "set_threads", "single_thread", "provenance",
+           "pyplot", "add_threads_argument", "set_threads", "blas_threads", "blas_thread_counts", "single_thread",
+           "provenance",
            "machine_load_warning", "rel_fro", "check", "finish", "run", "complete_folders", "detector_monte_carlo"]
 
 
-THREADS_HELP = ("torch intra-op threads of this process (default 1: the problems are small, and on a busy "
-                "machine torch's default thread pool made learning 256 random 4x2 systems 40-100 times slower)")
+THREADS_HELP = ("torch intra-op threads of this process, and of the OpenBLAS pools NumPy and SciPy use (default 1: "
+                "the problems are small, and on a busy machine torch's default thread pool made learning 256 random "
+                "4x2 systems 40-100 times slower)")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser, default: int = 1) -> argparse.ArgumentParser:
@@ -165,13 +167,72 @@ def pyplot():
 
 
 def set_threads(threads: int) -> int:
-    """Set torch's intra-op threads of this process (the scripts call it; the package never does); return
-    it. The experiments' matrices are small: on a loaded 2-core machine torch's default thread pool made
-    learning 256 random 4x2 systems take 5.8-13.6 s against 0.14 s with one thread (measured)."""
+    """Set torch's intra-op threads of this process, and those of the OpenBLAS libraries NumPy and SciPy have
+    loaded (:func:`blas_threads`; the scripts call it; the package never does); return it. The experiments'
+    matrices are small: on a loaded 2-core machine torch's default thread pool made learning 256 random 4x2
+    systems take 5.8-13.6 s against 0.14 s with one thread (measured); one learn at n = 16 on the single-problem
+    path (NumPy and SciPy's BLAS) took 4.8 ms with OpenBLAS's default 2 threads against 4.3 ms with one (2 cores,
+    load 1.6)."""
     if int(threads) < 1:
         raise SystemExit(f"--threads: expected a positive integer, found {threads}")
     torch.set_num_threads(int(threads))
+    blas_threads(int(threads))
     return int(threads)
+
+
+# The C entry point openblas_set_num_threads(int) under the names of the OpenBLAS builds NumPy and SciPy ship (the
+# symbol prefix and suffix of NumPy's 64-bit-integer build and of SciPy's, a plain OpenBLAS).
+_OPENBLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                     "openblas_set_num_threads")
+
+
+def _openblas_libraries():
+    try:
+        with open("/proc/self/maps") as fh:
+            return sorted({line.split()[-1] for line in fh if "openblas" in line.rsplit("/", 1)[-1].lower()})
+    except OSError:
+        return []
+
+
+def blas_thread_counts() -> dict:
+    """``{library file name: threads}`` of every OpenBLAS library mapped into this process (for provenance)."""
+    import ctypes
+    out = {}
+    for path in _openblas_libraries():
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _OPENBLAS_SETTERS:
+            fn = getattr(lib, name.replace("set_num", "get_num"), None)
+            if fn is not None:
+                fn.argtypes, fn.restype = [], ctypes.c_int
+                out[path.rsplit("/", 1)[-1]] = int(fn())
+                break
+    return out
+
+
+def blas_threads(threads: int) -> list:
+    """Set the threads of every OpenBLAS library mapped into this process (NumPy's and SciPy's: they are loaded by
+    the package's import) to ``threads``, through its own set-num-threads entry point; return the libraries set.
+    On a system without ``/proc/self/maps`` or without OpenBLAS, nothing is set (the environment variable
+    ``OPENBLAS_NUM_THREADS``, read when the library loads, still applies)."""
+    import ctypes
+    done = []
+    for path in _openblas_libraries():
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _OPENBLAS_SETTERS:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.argtypes = [ctypes.c_int]
+                fn.restype = None
+                fn(threads)
+                done.append(path.rsplit("/", 1)[-1])
+                break
+    return done
 
 
 def single_thread() -> None:
@@ -219,7 +280,8 @@ def machine_load_warning() -> str | None:
 
 
 def provenance() -> dict:
-    """Where a result came from, for results.json: torch threads, torch / Python / package versions, git
+    """Where a result came from, for results.json: torch threads (and NumPy's and SciPy's OpenBLAS threads), torch /
+    Python / package versions, git
     commit of the checkout (``-dirty`` when it has uncommitted changes), CPU model and count, load average."""
     import arrl_torch
     try:
@@ -227,6 +289,7 @@ def provenance() -> dict:
     except (OSError, AttributeError):
         load = None
     return {"threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(),
+            "blas_threads": blas_thread_counts(),
             "torch": torch.__version__, "python": platform.python_version(),
             "arrl_torch": getattr(arrl_torch, "__version__", None), "git_commit": _git_commit(),
             "cpu_model": _cpu_model(), "cpu_count": os.cpu_count(), "platform": platform.platform(),

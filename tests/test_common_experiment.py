@@ -5,6 +5,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
@@ -78,6 +80,27 @@ def test_threads_argument_and_provenance():
     assert prov["threads"] == 1 and prov["torch"] == torch.__version__
     assert prov["cpu_model"] and prov["arrl_torch"] and "git_commit" in prov
     assert make_parser("x", default_out="o").parse_args([]).threads == 1
+
+
+def test_threads_bound_numpy_and_scipy_blas():
+    # The single-problem learner runs on NumPy's and SciPy's OpenBLAS: --threads bounds their pools too, read back
+    # through OpenBLAS's own get-num-threads.
+    import sys
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the OpenBLAS libraries are found through /proc/self/maps")
+    import scipy.linalg  # noqa: F401  (SciPy's OpenBLAS is mapped)
+    from _common import blas_thread_counts, blas_threads, set_threads
+    before = blas_thread_counts()
+    if not before:
+        pytest.skip("no OpenBLAS library in this process")
+    try:
+        set_threads(1)
+        assert set(blas_thread_counts().values()) == {1}
+        blas_threads(2)
+        assert set(blas_thread_counts().values()) == {2}
+    finally:
+        for n in set(before.values()):
+            blas_threads(n)
 
 
 def _run_script(tmp_path, body: str):
