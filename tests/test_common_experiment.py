@@ -85,10 +85,10 @@ def test_threads_argument_and_provenance():
 def test_threads_bound_numpy_and_scipy_blas():
     # The single-problem learner runs on NumPy's and SciPy's OpenBLAS: --threads bounds their pools too, read back
     # through OpenBLAS's own get-num-threads.
-    import sys
+    import importlib
     if not sys.platform.startswith("linux"):
         pytest.skip("the OpenBLAS libraries are found through /proc/self/maps")
-    import scipy.linalg  # noqa: F401  (SciPy's OpenBLAS is mapped)
+    importlib.import_module("scipy.linalg")                        # (SciPy's OpenBLAS is mapped)
     from _common import blas_thread_counts, blas_threads, set_threads
     before = blas_thread_counts()
     if not before:
