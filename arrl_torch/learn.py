@@ -151,30 +151,48 @@ class _Factored:
         self.rank_rtol = rank_rtol
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p = n, m, p
-        U = data.Ixu + data.Ixpsi if (algorithm == "reduced" and data.Ixpsi is not None) else data.Ixu
+        reduced_u = algorithm == "reduced" and data.Ixpsi is not None
         w = _sym_weights_cached(n, data.Ixx.dtype, data.Ixx.device)
         self.use_psi = algorithm == "alg2"
-        fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
-        D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
         self.f = f = p + (nm if self.use_psi else 0)
-        self.L, self.d = D.shape[-2], D.shape[-1]
-        d = self.d
-        if self.L < d:
-            # Fewer rows than columns: pad with zero rows (the rank check reports the shortfall).
-            D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - self.L, d)], -2)
+        self.L, self.d = L, d = data.L, 2 * p + nm + (nm if self.use_psi else 0)
+        # (fewer rows than columns: D is padded with zero rows; the rank check reports the shortfall)
+        self.rows = rows = max(L, d)
+        blocks = [data.dxx, data.Ixx, data.Ixu] + ([data.Ixpsi] if (self.use_psi or reduced_u) else [])
         # mode="r" skips forming Q but has no backward; only the differentiable path needs "reduced".
-        mode = "reduced" if (torch.is_grad_enabled() and D.requires_grad) else "r"
+        mode = "reduced" if (torch.is_grad_enabled() and any(z.requires_grad for z in blocks)) else "r"
         if mode == "r":
-            # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
-            hh, tau = torch.geqrf(D)
+            # D = [fixed | Ixx | Ixu] written block by block into a column-major buffer (no cat), which geqrf then
+            # factors in place (no copy): Householder form, R_D is its upper triangle and Q_D' can be applied to a
+            # vector later. D itself is not kept: the error estimate needs only its squares (D2, transposed).
+            Dt = torch.empty(*data.Ixx.shape[:-2], d, rows, dtype=data.Ixx.dtype, device=data.Ixx.device)
+            D = Dt.mT                                                                    # (*b, rows, d)
+            torch.mul(data.dxx, w, out=D[..., :L, :p])
+            if self.use_psi:
+                D[..., :L, p:f].copy_(data.Ixpsi.flatten(-2))
+            D[..., :L, f:f + p].copy_(data.Ixx)
+            if reduced_u:
+                torch.add(data.Ixu, data.Ixpsi, out=D[..., :L, f + p:].unflatten(-1, (n, m)))
+            else:
+                D[..., :L, f + p:].copy_(data.Ixu.flatten(-2))
+            if rows > L:
+                D[..., L:, :].zero_()
+            self.D2 = Dt * Dt                                                            # (*b, d, rows)
+            tau = Dt.new_empty(*Dt.shape[:-2], d)
+            hh, tau = torch.geqrf(D, out=(D, tau))
             # (geqrf's output is column-major: the lower triangle of its row-major transpose, transposed back, is
             # a pass in storage order; triu, or a select with a mask, on it is about two and 1.7 times slower)
             RD = hh[..., :d, :].mT.tril().mT                                       # (*b, d, d), column-major
             self.householder = (hh, tau)
         else:
+            U = data.Ixu + data.Ixpsi if reduced_u else data.Ixu
+            fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
+            D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
+            if L < d:
+                D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - L, d)], -2)
             RD = torch.linalg.qr(D, mode=mode)[1]
             self.householder = None
-        self.D = _nograd(D)
+            self.D2 = None                       # (the first-order error estimate needs the Householder form)
         if batch is not None:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
@@ -244,7 +262,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k not in ("_last", "_lastb", "_full_w", "_flat"):      # (caches: rebuilt from the detached parts)
+            if k not in ("_last", "_lastb", "_full_w", "_flat", "_bsub"):      # (caches: rebuilt from the detached parts)
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -397,6 +415,21 @@ class _Factored:
         BtP = -0.5 * theta.view(f)[self.p:].reshape(n, m).transpose(-1, -2) if self.use_psi else None
         return P, Kn, BtP, None
 
+    def _bsub_parts(self) -> torch.Tensor:
+        """The back-substitution's constant of a batch outside autograd, ``Mb = [-2 W_top; 2 G2'] (*b, n^2 + nm, f)``
+        (row-major; ``G2 = R_D[:f, Ixu] (I (x) R')`` takes ``R_D[:f, Ixu] vec(K_{k+1}' R)`` to ``G2 vec(K_{k+1})``):
+        the right-hand side of ``R_F theta_F`` is ``r_top + Mb' [vec(K_{k+1}' R K_k); vec(K_{k+1})]`` (built once)."""
+        Mb = self.__dict__.get("_bsub")
+        if Mb is None:
+            n, m, f = self.n, self.m, self.f
+            RDu = _nograd(self.RDu_t).reshape(*self.RDu_t.shape[:-1], n, m)
+            G2t = (RDu @ _nograd(self.R).transpose(-1, -2).unsqueeze(-3)).permute(
+                *range(RDu.dim() - 3), -1, -2, -3).reshape(*RDu.shape[:-3], m * n, f)     # G2' (nm, f), rows (c, d')
+            Wt = _nograd(self.Wt)
+            Mb = torch.cat([-2 * Wt.expand(*G2t.shape[:-2], *Wt.shape[-2:]), 2 * G2t], -2)
+            self._bsub = Mb
+        return Mb
+
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
@@ -410,13 +443,22 @@ class _Factored:
             k = self._solve_bot(A_bot, r_bot, entry[4], own_rhs=True)                    # (*b, nm, 1)
             Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
             Knt = Kn.transpose(-1, -2)
-            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)     # K_{k+1}' R K_k, K_{k+1}' R
             r_top = entry[7][..., self.d - f:]
-            Wt = self.Wt.transpose(-1, -2)                                                # -W_top' (f, n^2)
-            if y_x.dim() == 1 and Wt.dim() == 2:
-                rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+            if k.dim() >= 3 and self.RD.shape[:-2] in ((), k.shape[:-2]) and not (
+                    torch.is_grad_enabled() and (k.requires_grad or self.RD.requires_grad or self.R.requires_grad)):
+                # A batch outside autograd: the right-hand side as a row, r_top' + [vec(K_{k+1}' R K_k)', k'] Mb
+                # with the constant Mb = [-2 W_top; 2 G2'] (_bsub_parts), one product of row vectors.
+                Mb = self._bsub_parts()
+                y = torch.cat([(Knt @ entry[5]).reshape(-1, 1, n * n), k.reshape(-1, 1, m * n)], -1)
+                Mb = Mb.expand(y.shape[0], *Mb.shape[-2:]) if Mb.dim() == 2 else Mb.reshape(-1, *Mb.shape[-2:])
+                rhs = torch.baddbmm(r_top.reshape(-1, 1, f), y, Mb).reshape(*k.shape[:-2], f, 1)
             else:
-                rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
+                y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)  # K_{k+1}' R K_k, K_{k+1}' R
+                Wt = self.Wt.transpose(-1, -2)                                            # -W_top' (f, n^2)
+                if y_x.dim() == 1 and Wt.dim() == 2:
+                    rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+                else:
+                    rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
             theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True).squeeze(-1)
             rel = None
             if residual:
@@ -593,7 +635,7 @@ class _Factored:
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
         fixed = [P.flatten(-2)[..., iab]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
         w = torch.cat(fixed + [w_xx, w_u], -1)                                    # (*b, d)
-        sd = torch.linalg.vector_norm(self.D * w.unsqueeze(-2), dim=-1)           # (*b, L)
+        sd = (self.D2.mT @ w.square().unsqueeze(-1)).squeeze(-1).sqrt()          # ||D_i diag(w)|| (*b, rows)
         if noise is None:
             noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
         e = eta.unsqueeze(-1) * sd * noise
@@ -722,8 +764,8 @@ class _Chunked:
         self._sync()
         if noise is None:
             # The draw of the unchunked solver: one (*batch, rows of D) standard normal tensor.
-            D0 = self.subs[0].D
-            noise = torch.randn(*self.batch, D0.shape[-2], generator=generator, dtype=D0.dtype, device=D0.device)
+            D0 = self.subs[0].RD
+            noise = torch.randn(*self.batch, self.subs[0].rows, generator=generator, dtype=D0.dtype, device=D0.device)
         parts = [self._split(t) for t in (K_prev, K, P, BtP, Q)] + [self._split(eta, 0), self._split(noise, 1)]
         return self._join([s.first_order_error(kp, k, p, b, q, e, generator, z)
                            for s, kp, k, p, b, q, e, z in zip(self.subs, *parts)])

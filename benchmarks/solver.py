@@ -248,6 +248,12 @@ def consensus_data(batch, substeps=10, camouflage=True):
     return interval_data(tr), s
 
 
+def _data_matrix(data):
+    """The reduced ARRL's data matrix ``D = [dxx w, Ixx, Ixu + Ixpsi]`` (*b, L, d), row-major, as the solver forms it."""
+    U = data.Ixu + data.Ixpsi if data.Ixpsi is not None else data.Ixu
+    return torch.cat([data.dxx * sym_weights(data.n, dtype=data.dxx.dtype), data.Ixx, U.flatten(-2)], -1)
+
+
 def bench_batch(batches, repeat):
     """Throughput of ``learn`` (reduced ARRL) on batches of consensus-size explorations, and its limits.
 
@@ -267,7 +273,10 @@ def bench_batch(batches, repeat):
         Qv, Rv, K0 = _validate(data, s["Q"], s["R"], s["K0"], "reduced")
         fac = L._factor(data, Rv, "reduced", data.batch_shape, L.RANK_RTOL)
         subs = fac.subs if isinstance(fac, L._Chunked) else [fac]
-        Ds = [sf.D for sf in subs]
+        # The data matrix D = [dxx w, Ixx, Ixu + Ixpsi] of each chunk (the solver factors it in place and keeps none).
+        D = _data_matrix(data)
+        bounds = fac.bounds if isinstance(fac, L._Chunked) else [0, D.shape[0]]
+        Ds = [D[i0:i1].contiguous() for i0, i1 in zip(bounds[:-1], bounds[1:])]
         A_bots = [sf.matrices(K0.expand(*sf.RD.shape[:-2], *K0.shape[-2:]),
                               Qv.expand(*sf.RD.shape[:-2], *Qv.shape[-2:]))[0][..., sf.f:, :] for sf in subs]
         sets[b] = (data, s)
