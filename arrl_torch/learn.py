@@ -158,38 +158,27 @@ class _Factored:
         self.L, self.d = L, d = data.L, 2 * p + nm + (nm if self.use_psi else 0)
         # (fewer rows than columns: D is padded with zero rows; the rank check reports the shortfall)
         self.rows = rows = max(L, d)
-        blocks = [data.dxx, data.Ixx, data.Ixu] + ([data.Ixpsi] if (self.use_psi or reduced_u) else [])
+        U = data.Ixu + data.Ixpsi if reduced_u else data.Ixu
+        fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
+        D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
+        if L < d:
+            D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - L, d)], -2)
         # mode="r" skips forming Q but has no backward; only the differentiable path needs "reduced".
-        mode = "reduced" if (torch.is_grad_enabled() and any(z.requires_grad for z in blocks)) else "r"
+        mode = "reduced" if (torch.is_grad_enabled() and D.requires_grad) else "r"
         if mode == "r":
-            # D = [fixed | Ixx | Ixu] written block by block into a column-major buffer (no cat), which geqrf then
-            # factors in place (no copy): Householder form, R_D is its upper triangle and Q_D' can be applied to a
-            # vector later. D itself is not kept: the error estimate needs only its squares (D2, transposed).
-            Dt = torch.empty(*data.Ixx.shape[:-2], d, rows, dtype=data.Ixx.dtype, device=data.Ixx.device)
-            D = Dt.mT                                                                    # (*b, rows, d)
-            torch.mul(data.dxx, w, out=D[..., :L, :p])
-            if self.use_psi:
-                D[..., :L, p:f].copy_(data.Ixpsi.flatten(-2))
-            D[..., :L, f:f + p].copy_(data.Ixx)
-            if reduced_u:
-                torch.add(data.Ixu, data.Ixpsi, out=D[..., :L, f + p:].unflatten(-1, (n, m)))
-            else:
-                D[..., :L, f + p:].copy_(data.Ixu.flatten(-2))
-            if rows > L:
-                D[..., L:, :].zero_()
-            self.D2 = Dt * Dt                                                            # (*b, d, rows)
+            # D = [fixed | Ixx | Ixu] (row-major, a cat) copied once to column-major, which geqrf then
+            # factors in place (no copy of its own): Householder form, R_D is its upper triangle and Q_D' can be
+            # applied to a vector later. D is not kept: the error estimate needs only its squares, which overwrite
+            # the row-major copy. (Writing the blocks into the column-major buffer directly, strided, is slower.)
+            Dt = D.mT.contiguous()                                                       # (*b, d, rows)
+            self.D2 = D.square_()                                                        # (*b, rows, d)
             tau = Dt.new_empty(*Dt.shape[:-2], d)
-            hh, tau = torch.geqrf(D, out=(D, tau))
+            hh, tau = torch.geqrf(Dt.mT, out=(Dt.mT, tau))
             # (geqrf's output is column-major: the lower triangle of its row-major transpose, transposed back, is
             # a pass in storage order; triu, or a select with a mask, on it is about two and 1.7 times slower)
             RD = hh[..., :d, :].mT.tril().mT                                       # (*b, d, d), column-major
             self.householder = (hh, tau)
         else:
-            U = data.Ixu + data.Ixpsi if reduced_u else data.Ixu
-            fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
-            D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
-            if L < d:
-                D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - L, d)], -2)
             RD = torch.linalg.qr(D, mode=mode)[1]
             self.householder = None
             self.D2 = None                       # (the first-order error estimate needs the Householder form)
@@ -635,7 +624,7 @@ class _Factored:
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
         fixed = [P.flatten(-2)[..., iab]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
         w = torch.cat(fixed + [w_xx, w_u], -1)                                    # (*b, d)
-        sd = (self.D2.mT @ w.square().unsqueeze(-1)).squeeze(-1).sqrt()          # ||D_i diag(w)|| (*b, rows)
+        sd = (self.D2 @ w.square().unsqueeze(-1)).squeeze(-1).sqrt()             # ||D_i diag(w)|| (*b, rows)
         if noise is None:
             noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
         e = eta.unsqueeze(-1) * sd * noise
