@@ -488,9 +488,9 @@ class _Factored:
             Lc, info = torch.linalg.cholesky_ex(At @ A)
             if not bool(info.any()):
                 rt = r.transpose(-1, -2)
-                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                x = _chol_solve((rt @ A).transpose(-1, -2), Lc)
                 res = rt - x.transpose(-1, -2) @ At
-                dx = torch.cholesky_solve((res @ A).transpose(-1, -2), Lc)
+                dx = _chol_solve((res @ A).transpose(-1, -2), Lc)
                 nx = torch.linalg.vector_norm(x, dim=(-2, -1))
                 if bool((torch.linalg.vector_norm(dx, dim=(-2, -1)) <= NORMAL_ACCEPT * nx).all()):
                     return x + dx
@@ -521,9 +521,9 @@ class _Factored:
                 # Matrix-vector products as row-vector products (much faster batched on CPU): A'v = (v'A)'.
                 At = A.transpose(-1, -2)
                 rt = r.transpose(-1, -2)
-                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                x = _chol_solve((rt @ A).transpose(-1, -2), Lc)
                 for _ in range(2):
-                    dx = torch.cholesky_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
+                    dx = _chol_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
                     x = x + dx
                 if bool((torch.linalg.vector_norm(dx, dim=(-2, -1))
                          <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
@@ -545,7 +545,8 @@ class _Factored:
         """Relative least-squares residual ``(*b,)`` of the iteration at ``K_k = K`` solved by ``K_next``."""
         if self.full_rank_F:
             entry = self._bentry(K, Q)
-            res = (entry[2] @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - entry[3]
+            # (A k as the row vector k' A': A' = A_bot.mT is the row-major block of the kept [A_bot, r_bot])
+            res = (K_next.flatten(-2).unsqueeze(-2) @ entry[2].mT).squeeze(-2) - entry[3]
             return torch.linalg.vector_norm(res, dim=-1) / \
                 torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         A, r = self.matrices(K, Q)
@@ -758,6 +759,12 @@ class _Chunked:
         parts = [self._split(t) for t in (K_prev, K, P, BtP, Q)] + [self._split(eta, 0), self._split(noise, 1)]
         return self._join([s.first_order_error(kp, k, p, b, q, e, generator, z)
                            for s, kp, k, p, b, q, e, z in zip(self.subs, *parts)])
+
+
+def _chol_solve(b: torch.Tensor, Lc: torch.Tensor) -> torch.Tensor:
+    """``torch.cholesky_solve(b, Lc)`` (lower ``Lc``) as its two triangular solves, the same operations without its
+    copies of ``Lc`` and ``b`` (bit for bit the same result)."""
+    return torch.linalg.solve_triangular(Lc.mH, torch.linalg.solve_triangular(Lc, b, upper=False), upper=True)
 
 
 def _factor(data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rtol: float):
