@@ -84,6 +84,8 @@ NORMAL_MIN_BATCH = 16
 # at least NORMAL_MIN_BATCH problems each), so that a chunk's temporaries stay in the cache.
 CHUNK_BYTES = 4 * 2 ** 20
 CHUNKING = True          # False: never chunk (the unchunked reference of tests and benchmarks)
+CHUNK_MAJOR = True       # False: a chunked batch iterates batch-wide, every chunk once per iteration (reference)
+CHUNK_HORIZON = None     # the chunk-major loop's first horizon: None, the first chunk's own stop; an int (tests)
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15
 
@@ -681,6 +683,10 @@ class _Chunked:
         """Per-chunk views of ``z`` (or ``None``), broadcast to ``(*batch, *core)`` with ``core`` trailing dims."""
         if z is None:
             return [None] * len(self.subs)
+        reg = self.__dict__.get("_pieces")
+        if reg is not None and id(z) in reg and reg[id(z)][0] is z:
+            # A tensor joined by iterate: its chunks' own tensors (whose kept per-K entries they key)
+            return list(reg[id(z)][1])
         cs = z.shape[z.dim() - core:]
         zf = z.expand(*self.batch, *cs).reshape(self.batch.numel(), *cs)
         return [zf[i0:i1] for i0, i1 in zip(self.bounds[:-1], self.bounds[1:])]
@@ -744,6 +750,75 @@ class _Chunked:
         self._sync()
         out = [s.step(k, q, residual) for s, k, q in zip(self.subs, self._split(K), self._split(Q))]
         return tuple(self._join([o[i] for o in out]) for i in range(4))
+
+    def iterate(self, K0: torch.Tensor, Q: torch.Tensor, tol: float, max_iter: int):
+        """The policy iteration of :func:`learn` outside autograd, chunk by chunk: every chunk runs its iterations in
+        a row (its constants and K-problems stay in the cache), up to a horizon, and the stopping test of
+        :func:`learn` is applied to the batch-wide ``delta_k`` (the largest over the chunks) afterwards; while it
+        has not stopped, every chunk runs one more iteration. The horizon starts at the iteration where the first
+        chunk alone would stop. Iterates, stopping iteration and flags are those of the batch-wide loop (a chunk
+        that ran past the stop is cut back to it). Returns ``(P, K, BtP, K_in, Ks, Ps, iterations, converged,
+        element_converged)`` as :func:`learn`'s loop leaves them (``Ks``, ``Ps``: lists of batch tensors)."""
+        self._sync()
+        C = len(self.subs)
+        Qs = self._split(Q)
+        Kc = [[k] for k in self._split(K0)]          # K_0, K_1, ... of each chunk
+        Pc, Bc = [[] for _ in range(C)], [[] for _ in range(C)]
+        dc = [[None] for _ in range(C)]              # d_el of iteration k at [k - 1] (none for the first)
+
+        def stops(delta, delta_prev):
+            theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
+            return delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
+                                                          or (theta < 1 and theta / (1 - theta) * delta < tol)))
+
+        def run(c, upto, alone=False):
+            sub, q, dprev = self.subs[c], Qs[c], math.inf
+            while len(Pc[c]) < upto:
+                P, K, BtP, _ = sub.step(Kc[c][-1], q)
+                Kc[c].append(K)
+                Pc[c].append(P)
+                Bc[c].append(BtP)
+                if len(Pc[c]) >= 2:
+                    d_el = torch.linalg.matrix_norm(P - Pc[c][-2]) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
+                    dc[c].append(d_el)
+                    if alone:
+                        delta = float(d_el.max())
+                        if stops(delta, dprev):
+                            return
+                        dprev = delta
+
+        if CHUNK_HORIZON is None:
+            run(0, max_iter, alone=True)
+        else:
+            run(0, max(1, min(CHUNK_HORIZON, max_iter)))
+        H = len(Pc[0])
+        for c in range(1, C):
+            run(c, H)
+        k, delta_prev, stop = 1, math.inf, None
+        el_conv = torch.zeros(self.batch, dtype=torch.bool, device=K0.device)
+        while True:
+            while k < H:
+                k += 1
+                d_el = torch.cat([dc[c][k - 1] for c in range(C)]).reshape(self.batch)
+                delta = float(d_el.max())
+                el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                if stops(delta, delta_prev):
+                    stop = k
+                    el_conv = torch.ones_like(el_conv)
+                    break
+                delta_prev = delta
+            if stop is not None or H >= max_iter:
+                break
+            H += 1
+            for c in range(C):
+                run(c, H)
+        it = H if stop is None else stop
+        Ks = [self._join([Kc[c][j] for c in range(C)]) for j in range(it + 1)]
+        Ps = [self._join([Pc[c][j] for c in range(C)]) for j in range(it)]
+        BtP = self._join([Bc[c][it - 1] for c in range(C)])
+        K_in = Ks[it - 1]
+        self._pieces = {id(K_in): (K_in, [Kc[c][it - 1] for c in range(C)])}
+        return Ps[-1], Ks[-1], BtP, K_in, Ks, Ps, it, stop is not None, el_conv
 
     def residual(self, K: torch.Tensor, Q: torch.Tensor, K_next: torch.Tensor) -> torch.Tensor:
         self._sync()
@@ -1217,8 +1292,13 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     flat = len(batch) == 0
     el_conv = False if flat else torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
+    # A chunked batch outside autograd iterates chunk by chunk (_Chunked.iterate: the same iterates and stopping
+    # decision as the loop below, each chunk's constants kept in the cache over its iterations).
+    chunk_major = CHUNK_MAJOR and isinstance(fd, _Chunked) and not needs_grad
+    if chunk_major:
+        P, K, BtP, K_in, Ks, Ps, it, converged, el_conv = fd.iterate(K, Qd, tol, max_iter)
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
-        for it in range(1, max_iter + 1):
+        for it in range(1, (0 if chunk_major else max_iter) + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
             Ks.append(_nograd(K))

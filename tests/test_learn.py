@@ -1,4 +1,6 @@
 """Learned gains against control.lqr; data identities; batching; gradients; bad input."""
+import warnings
+
 import control
 import numpy as np
 import pytest
@@ -227,6 +229,32 @@ def test_chunked_batch_equals_unchunked(consensus_batch, monkeypatch, algorithm)
         # and against the independent reference
         for K in chunked.K.reshape(-1, 6, 6):
             assert rel(K, K_ref) < CONSENSUS_RTOL
+
+
+@pytest.mark.parametrize("tol, max_iter, horizon", [(1e-10, 50, None), (1e-6, 50, None), (1e-15, 50, None),
+                                                     (1e-10, 1, None), (1e-10, 2, None), (1e-10, 4, None),
+                                                     (1e-10, 50, 1), (1e-10, 50, 5), (1e-10, 50, 30), (1e-10, 6, 3)])
+def test_chunk_major_iteration_equals_batch_wide(consensus_batch, monkeypatch, tol, max_iter, horizon):
+    # A chunked batch iterates chunk by chunk up to a horizon (_Chunked.iterate) and applies the batch-wide stopping
+    # test afterwards: iterates, stopping iteration, flags and the error estimate are those of the batch-wide
+    # loop (every chunk once per iteration), bit for bit: with the first chunk's own stop as the horizon, with a
+    # horizon before the stop (extended iteration by iteration) and after it (the chunks cut back to the stop, their
+    # kept K-problems at the last iterate recomputed), and for an iteration cut off by max_iter (not converged).
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")
+    s, K_ref, data = consensus_batch
+    monkeypatch.setattr(L, "CHUNK_BYTES", 1)            # chunks of NORMAL_MIN_BATCH = 16: 40 -> 20 + 20
+    monkeypatch.setattr(L, "CHUNK_HORIZON", horizon)
+    kw = dict(algorithm="reduced", tol=tol, max_iter=max_iter, check_stability=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        major = learn(data, s["Q"], s["R"], s["K0"], **kw)
+        monkeypatch.setattr(L, "CHUNK_MAJOR", False)
+        wide = learn(data, s["Q"], s["R"], s["K0"], **kw)
+    assert (major.iterations, major.converged) == (wide.iterations, wide.converged)
+    assert wide.converged == (max_iter > 6)
+    for name in ("K", "P", "K_history", "P_history", "residual", "K_error_estimate", "ok", "element_converged"):
+        assert torch.equal(getattr(major, name), getattr(wide, name)), name
 
 
 def test_chunked_batch_keeps_float32_and_grad(consensus_batch, monkeypatch):
