@@ -53,6 +53,8 @@ ALGORITHMS = ("alg1", "alg2", "reduced")
 
 # P_k must be positive definite while K_k stabilises (Kleinman); below this relative eigenvalue it is not.
 PD_RTOL = 1e-9
+# From this many matrices P_k in a batch on, their definiteness test is first tried by Cholesky (_pd_certain).
+PD_CHOL_MIN = 256
 # Stop as converged when the relative change of P_k is below STALL_TOL and no longer shrinking by more
 # than STALL_RATIO per iteration (rounding floor of an ill-conditioned Theta_k).
 STALL_TOL = 1e-7
@@ -1075,6 +1077,18 @@ def model_stability(data: IntervalData, K0: torch.Tensor, *, safety: float = 10.
     return {"status": status, "abscissa": absc, "margin": margin, "radius": radius}
 
 
+def _pd_certain(P: torch.Tensor, q_definite: bool) -> bool:
+    """True when every (finite, symmetric) ``P : (*b, n, n)`` passes learn's definiteness test for certain: the
+    Cholesky factorisation of ``P - c I`` succeeds, with ``c = 2 PD_RTOL ||P||_F`` (``q_definite``: then
+    ``lambda_min(P) > c - (rounding) > PD_RTOL |lambda_max|``) or ``c = -PD_RTOL ||P||_F / (2 sqrt(n))`` (then
+    ``lambda_min(P) > -PD_RTOL |lambda_max|``). False (decide by the eigenvalues) when one factorisation fails."""
+    n = P.shape[-1]
+    c = torch.linalg.matrix_norm(P) * (2 * PD_RTOL if q_definite else -PD_RTOL / (2 * math.sqrt(n)))
+    M = P.clone()
+    M.diagonal(dim1=-2, dim2=-1).sub_(c.unsqueeze(-1))
+    return not bool(torch.linalg.cholesky_ex(M)[1].any())
+
+
 def _raise_pd(bad: torch.Tensor, lo: torch.Tensor, k: int, hint: str = ""):
     """Raise StabilityError for the batch elements ``bad`` whose ``P_k`` is not positive (semi-)definite
     (``lo`` : (*batch,) the smallest eigenvalues, NaN for a non-finite ``P_k``)."""
@@ -1332,10 +1346,14 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
     all_fin = bool(torch.isfinite(P_hist).all())
     fin = None if all_fin else torch.isfinite(P_hist).flatten(-2).all(-1)
-    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
-        fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
-    lo, hi = ev[..., 0], ev[..., -1].abs()
-    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
+    if all_fin and len(batch) > 0 and P_hist.shape[:-2].numel() >= PD_CHOL_MIN and _pd_certain(P_hist, q_definite):
+        # (every P_k passes, proven by one batched Cholesky factorisation: the eigenvalues are not needed)
+        bad = torch.zeros(P_hist.shape[:-2], dtype=torch.bool, device=P_hist.device)
+    else:
+        ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
+            fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
+        lo, hi = ev[..., 0], ev[..., -1].abs()
+        bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
     if not all_fin:
         bad = bad | ~fin
         lo = torch.where(fin, lo, torch.full_like(lo, float("nan")))

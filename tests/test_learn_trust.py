@@ -106,6 +106,36 @@ def test_batch_bad_element_is_flagged_and_named():
     assert rel(res.K[0], K_good) < 1e-6
 
 
+@pytest.mark.parametrize("pd_chol_min", [1, 10 ** 9])
+def test_batch_bad_element_flagged_with_and_without_the_cholesky_definiteness_test(monkeypatch, pd_chol_min):
+    # The definiteness test of the P_k first tried by one batched Cholesky factorisation (_pd_certain) or straight
+    # by the eigenvalues: the same findings.
+    import importlib
+    L = importlib.import_module("arrl_torch.learn")
+    monkeypatch.setattr(L, "PD_CHOL_MIN", pd_chol_min)
+    test_batch_bad_element_is_flagged_and_named()
+
+
+def test_cholesky_definiteness_test_is_certain():
+    # _pd_certain says "every P passes" only when learn's eigenvalue test (lambda_min > PD_RTOL |lambda_max|, or
+    # >= -PD_RTOL |lambda_max| for a semi-definite Q) passes for every matrix (numpy's eigenvalues as reference).
+    from arrl_torch.learn import PD_RTOL, _pd_certain
+    g = np.random.default_rng(1)
+    n = 6
+    for lo in (1.0, 1e-3, 1e-8, 3e-9, 1.5e-9, 1e-9, 5e-10, 0.0, -1e-10, -3e-10, -1e-9, -1e-6):
+        for q_definite in (True, False):
+            V = np.linalg.qr(g.standard_normal((n, n)))[0]
+            ev = np.concatenate([[lo], g.uniform(0.5, 1.0, n - 2), [1.0]])
+            P = torch.tensor((V * ev) @ V.T)
+            P = (P + P.T) / 2
+            w = np.linalg.eigvalsh(P.numpy())
+            passes = w[0] > PD_RTOL * abs(w[-1]) if q_definite else w[0] >= -PD_RTOL * abs(w[-1])
+            certain = _pd_certain(P.expand(3, n, n), q_definite)
+            assert passes or not certain, (lo, q_definite)
+            if abs(lo) >= 1e-3:
+                assert certain == (lo > 0), (lo, q_definite)      # far from the threshold it decides
+
+
 def test_default_substeps_follow_the_probe_band():
     A, B = random_stable_matrices(3, 1, 2)
     fast = SumOfSines.random(1, n_sines=10, band=(1.0, 500.0), seed=0)
