@@ -345,8 +345,12 @@ class _Factored:
         n, m, db = self.n, self.m, self.d - self.f
         RK = self.R @ K
         At = self._kcols(RK, self.C_Ub, self.Wm_b, m, n, db, transposed=True)            # (*b, nm, d - f)
-        Qk = torch.addmm(Q, K.transpose(-1, -2), RK) if Q.dim() == 2 and RK.dim() == 2 else \
-            Q + K.transpose(-1, -2) @ RK
+        if Q.dim() == 2 and RK.dim() == 2:
+            Qk = torch.addmm(Q, K.transpose(-1, -2), RK)
+        elif RK.dim() == 3 and K.shape == RK.shape and Q.shape[-3:] in (RK.shape, RK.shape[-2:]):
+            Qk = torch.baddbmm(Q, K.transpose(-1, -2), RK)               # (the same sums as Q + K'RK)
+        else:
+            Qk = Q + K.transpose(-1, -2) @ RK
         qf = Qk.reshape(*Qk.shape[:-2], 1, n * n)
         r_bot = qf @ self.Wb                                                              # -vec(Q_k)' W_bot
         # [A_bot, r_bot] column-major: its Householder QR gives Q'r_bot in its last column (no separate ormqr).
@@ -766,7 +770,18 @@ class _Chunked:
         Qs = self._split(Q)
         Kc = [[k] for k in self._split(K0)]          # K_0, K_1, ... of each chunk
         Pc, Bc = [[] for _ in range(C)], [[] for _ in range(C)]
-        dc = [[None] for _ in range(C)]              # d_el of iteration k at [k - 1] (none for the first)
+        dc = [{} for _ in range(C)]                  # d_el of iteration k (k >= 2) of each chunk
+
+        def d_el(P, P_prev):
+            return torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
+
+        def fill(c):
+            # d_el of the chunk's iterations not yet compared, in one batched call (the same values element by
+            # element as one call per iteration)
+            k0 = 2 + len(dc[c])
+            if k0 <= len(Pc[c]):
+                S = torch.stack(Pc[c][k0 - 2:])
+                dc[c].update(zip(range(k0, len(Pc[c]) + 1), d_el(S[1:], S[:-1]).unbind(0)))
 
         def stops(delta, delta_prev):
             theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
@@ -780,14 +795,12 @@ class _Chunked:
                 Kc[c].append(K)
                 Pc[c].append(P)
                 Bc[c].append(BtP)
-                if len(Pc[c]) >= 2:
-                    d_el = torch.linalg.matrix_norm(P - Pc[c][-2]) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
-                    dc[c].append(d_el)
-                    if alone:
-                        delta = float(d_el.max())
-                        if stops(delta, dprev):
-                            return
-                        dprev = delta
+                if alone and len(Pc[c]) >= 2:
+                    d = dc[c][len(Pc[c])] = d_el(P, Pc[c][-2])
+                    delta = float(d.max())
+                    if stops(delta, dprev):
+                        return
+                    dprev = delta
 
         if CHUNK_HORIZON is None:
             run(0, max_iter, alone=True)
@@ -799,11 +812,13 @@ class _Chunked:
         k, delta_prev, stop = 1, math.inf, None
         el_conv = torch.zeros(self.batch, dtype=torch.bool, device=K0.device)
         while True:
+            for c in range(C):
+                fill(c)
             while k < H:
                 k += 1
-                d_el = torch.cat([dc[c][k - 1] for c in range(C)]).reshape(self.batch)
-                delta = float(d_el.max())
-                el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                d = torch.cat([dc[c][k] for c in range(C)]).reshape(self.batch)
+                delta = float(d.max())
+                el_conv = d < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
                 if stops(delta, delta_prev):
                     stop = k
                     el_conv = torch.ones_like(el_conv)
