@@ -431,6 +431,9 @@ def main(argv=None):
         learn_over_care_n16=lc["learn_over_care"],
         **{f"batch{b}_over_batch1_throughput": bt[b]["systems_per_s"] / bt[1]["systems_per_s"]
            for b in batches if b > 1},
+        # The same ratios in CPU time (best run each): a 0.6 s batch-1024 call is descheduled on a loaded machine far
+        # more often than a 2.5 ms batch-1 call, which lowers the wall-time ratio above.
+        **{f"batch{b}_over_batch1_throughput_cpu": bt[b]["cpu_ratio_over_batch1"] for b in batches if b > 1},
         batch_largest=max(batches), learn_profile_n16=prof,
         # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
         # same baselines: the limits of the ratios above.
@@ -446,7 +449,8 @@ def main(argv=None):
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in ("per_iteration_speedup_n16", "learn_over_care_n16",
                                               "batch64_over_batch1_throughput",
-                                              "batch1024_over_batch1_throughput", "per_iteration_speedup_floor_n16",
+                                              "batch1024_over_batch1_throughput", "batch1024_over_batch1_throughput_cpu",
+                                              "per_iteration_speedup_floor_n16",
                                               "floor_over_care_n16",
                                               "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor")
                       + tuple(f"learn_over_qr_limit_n{k}" for k in lq)}, indent=2))
