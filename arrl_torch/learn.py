@@ -582,11 +582,14 @@ class _Factored:
             if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
             nm = A_bot.shape[-1]
-            R2 = hh2[..., :nm, :nm].mT.tril().mT
             A_top = self._kcols(_nograd(entry[5]), _nograd(self.C_Ut), _nograd(self.Wm_t), self.m, self.n, p)
-            top = torch.cat([RD[..., :p, :p], A_top], -1)
-            bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
-            RG = torch.cat([top, bot], -2)
+            # RG written block by block into one buffer (the same entries as concatenating the blocks)
+            RG = A_top.new_empty(*A_top.shape[:-2], p + nm, p + nm)
+            RG[..., :p, :p] = RD[..., :p, :p]
+            RG[..., :p, p:] = A_top
+            RG[..., p:, :p] = 0
+            RG[..., p:, p:] = hh2[..., :nm, :nm]
+            RG[..., p:, p:].triu_()
         else:
             A = self._entry(K0.detach(), Q.detach())[2].detach()
             G = torch.cat([RD[..., :, :p], A], -1)
