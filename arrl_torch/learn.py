@@ -161,7 +161,7 @@ class _Factored:
         self.f = f = p + (nm if self.use_psi else 0)
         self.L, self.d = L, d = data.L, 2 * p + nm + (nm if self.use_psi else 0)
         # (fewer rows than columns: D is padded with zero rows; the rank check reports the shortfall)
-        self.rows = rows = max(L, d)
+        self.rows = max(L, d)
         U = data.Ixu + data.Ixpsi if reduced_u else data.Ixu
         fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
         D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
