@@ -55,6 +55,8 @@ ALGORITHMS = ("alg1", "alg2", "reduced")
 
 # P_k must be positive definite while K_k stabilises (Kleinman); below this relative eigenvalue it is not.
 PD_RTOL = 1e-9
+# From this many matrices P_k in a batch on, their definiteness test is first tried by Cholesky (_pd_certain).
+PD_CHOL_MIN = 256
 # Stop as converged when the relative change of P_k is below STALL_TOL and no longer shrinking by more
 # than STALL_RATIO per iteration (rounding floor of an ill-conditioned Theta_k).
 STALL_TOL = 1e-7
@@ -86,6 +88,8 @@ NORMAL_MIN_BATCH = 16
 # at least NORMAL_MIN_BATCH problems each), so that a chunk's temporaries stay in the cache.
 CHUNK_BYTES = 4 * 2 ** 20
 CHUNKING = True          # False: never chunk (the unchunked reference of tests and benchmarks)
+CHUNK_MAJOR = True       # False: a chunked batch iterates batch-wide, every chunk once per iteration (reference)
+CHUNK_HORIZON = None     # the chunk-major loop's first horizon: None, the first chunk's own stop; an int (tests)
 # Relative accuracy assumed for data that carry no error estimate (rounding of the integrals).
 DATA_EPS = 1e-15
 # One unbatched float64 CPU problem of Algorithm 1 or the reduced ARRL outside autograd is solved through LAPACK
@@ -156,22 +160,29 @@ class _Factored:
         self.rank_rtol = rank_rtol
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p = n, m, p
-        U = data.Ixu + data.Ixpsi if (algorithm == "reduced" and data.Ixpsi is not None) else data.Ixu
+        reduced_u = algorithm == "reduced" and data.Ixpsi is not None
         w = _sym_weights_cached(n, data.Ixx.dtype, data.Ixx.device)
         self.use_psi = algorithm == "alg2"
+        self.f = f = p + (nm if self.use_psi else 0)
+        self.L, self.d = L, d = data.L, 2 * p + nm + (nm if self.use_psi else 0)
+        # (fewer rows than columns: D is padded with zero rows; the rank check reports the shortfall)
+        self.rows = max(L, d)
+        U = data.Ixu + data.Ixpsi if reduced_u else data.Ixu
         fixed = [data.dxx * w] + ([data.Ixpsi.flatten(-2)] if self.use_psi else [])
         D = torch.cat(fixed + [data.Ixx, U.flatten(-2)], -1)
-        self.f = f = p + (nm if self.use_psi else 0)
-        self.L, self.d = D.shape[-2], D.shape[-1]
-        d = self.d
-        if self.L < d:
-            # Fewer rows than columns: pad with zero rows (the rank check reports the shortfall).
-            D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - self.L, d)], -2)
+        if L < d:
+            D = torch.cat([D, D.new_zeros(*D.shape[:-2], d - L, d)], -2)
         # mode="r" skips forming Q but has no backward; only the differentiable path needs "reduced".
         mode = "reduced" if (torch.is_grad_enabled() and D.requires_grad) else "r"
         if mode == "r":
-            # Householder form: R_D is its upper triangle, and Q_D' can be applied to a vector later.
-            hh, tau = torch.geqrf(D)
+            # D = [fixed | Ixx | Ixu] (row-major, a cat) copied once to column-major, which geqrf then
+            # factors in place (no copy of its own): Householder form, R_D is its upper triangle and Q_D' can be
+            # applied to a vector later. D is not kept: the error estimate needs only its squares, which overwrite
+            # the row-major copy. (Writing the blocks into the column-major buffer directly, strided, is slower.)
+            Dt = D.mT.contiguous()                                                       # (*b, d, rows)
+            self.D2 = D.square_()                                                        # (*b, rows, d)
+            tau = Dt.new_empty(*Dt.shape[:-2], d)
+            hh, tau = torch.geqrf(Dt.mT, out=(Dt.mT, tau))
             # (geqrf's output is column-major: the lower triangle of its row-major transpose, transposed back, is
             # a pass in storage order; triu, or a select with a mask, on it is about two and 1.7 times slower)
             RD = hh[..., :d, :].mT.tril().mT                                       # (*b, d, d), column-major
@@ -179,7 +190,7 @@ class _Factored:
         else:
             RD = torch.linalg.qr(D, mode=mode)[1]
             self.householder = None
-        self.D = _nograd(D)
+            self.D2 = None                       # (the first-order error estimate needs the Householder form)
         if batch is not None:
             RD = RD.expand(*broadcast_shapes(RD.shape[:-2], batch), d, d)
         self.RD = RD
@@ -249,7 +260,7 @@ class _Factored:
     def detached(self) -> "_Factored":
         new = object.__new__(_Factored)
         for k, v in self.__dict__.items():
-            if k not in ("_last", "_lastb", "_full_w", "_flat"):      # (caches: rebuilt from the detached parts)
+            if k not in ("_last", "_lastb", "_full_w", "_flat", "_bsub"):      # (caches: rebuilt from the detached parts)
                 setattr(new, k, v.detach() if isinstance(v, torch.Tensor) else v)
         return new
 
@@ -339,8 +350,12 @@ class _Factored:
         n, m, db = self.n, self.m, self.d - self.f
         RK = self.R @ K
         At = self._kcols(RK, self.C_Ub, self.Wm_b, m, n, db, transposed=True)            # (*b, nm, d - f)
-        Qk = torch.addmm(Q, K.transpose(-1, -2), RK) if Q.dim() == 2 and RK.dim() == 2 else \
-            Q + K.transpose(-1, -2) @ RK
+        if Q.dim() == 2 and RK.dim() == 2:
+            Qk = torch.addmm(Q, K.transpose(-1, -2), RK)
+        elif RK.dim() == 3 and K.shape == RK.shape and Q.shape[-3:] in (RK.shape, RK.shape[-2:]):
+            Qk = torch.baddbmm(Q, K.transpose(-1, -2), RK)               # (the same sums as Q + K'RK)
+        else:
+            Qk = Q + K.transpose(-1, -2) @ RK
         qf = Qk.reshape(*Qk.shape[:-2], 1, n * n)
         r_bot = qf @ self.Wb                                                              # -vec(Q_k)' W_bot
         # [A_bot, r_bot] column-major: its Householder QR gives Q'r_bot in its last column (no separate ormqr).
@@ -402,6 +417,21 @@ class _Factored:
         BtP = -0.5 * theta.view(f)[self.p:].reshape(n, m).transpose(-1, -2) if self.use_psi else None
         return P, Kn, BtP, None
 
+    def _bsub_parts(self) -> torch.Tensor:
+        """The back-substitution's constant of a batch outside autograd, ``Mb = [-2 W_top; 2 G2'] (*b, n^2 + nm, f)``
+        (row-major; ``G2 = R_D[:f, Ixu] (I (x) R')`` takes ``R_D[:f, Ixu] vec(K_{k+1}' R)`` to ``G2 vec(K_{k+1})``):
+        the right-hand side of ``R_F theta_F`` is ``r_top + Mb' [vec(K_{k+1}' R K_k); vec(K_{k+1})]`` (built once)."""
+        Mb = self.__dict__.get("_bsub")
+        if Mb is None:
+            n, m, f = self.n, self.m, self.f
+            RDu = _nograd(self.RDu_t).reshape(*self.RDu_t.shape[:-1], n, m)
+            G2t = (RDu @ _nograd(self.R).transpose(-1, -2).unsqueeze(-3)).permute(
+                *range(RDu.dim() - 3), -1, -2, -3).reshape(*RDu.shape[:-3], m * n, f)     # G2' (nm, f), rows (c, d')
+            Wt = _nograd(self.Wt)
+            Mb = torch.cat([-2 * Wt.expand(*G2t.shape[:-2], *Wt.shape[-2:]), 2 * G2t], -2)
+            self._bsub = Mb
+        return Mb
+
     def step(self, K: torch.Tensor, Q: torch.Tensor, residual: bool = False):
         """One iteration: ``(P_k, K_{k+1}, B'P_k or None, relative residual or None)``."""
         n, m, p, f = self.n, self.m, self.p, self.f
@@ -415,13 +445,22 @@ class _Factored:
             k = self._solve_bot(A_bot, r_bot, entry[4], own_rhs=True)                    # (*b, nm, 1)
             Kn = k.squeeze(-1).reshape(*k.shape[:-2], m, n)
             Knt = Kn.transpose(-1, -2)
-            y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)     # K_{k+1}' R K_k, K_{k+1}' R
             r_top = entry[7][..., self.d - f:]
-            Wt = self.Wt.transpose(-1, -2)                                                # -W_top' (f, n^2)
-            if y_x.dim() == 1 and Wt.dim() == 2:
-                rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+            if k.dim() >= 3 and self.RD.shape[:-2] in ((), k.shape[:-2]) and not (
+                    torch.is_grad_enabled() and (k.requires_grad or self.RD.requires_grad or self.R.requires_grad)):
+                # A batch outside autograd: the right-hand side as a row, r_top' + [vec(K_{k+1}' R K_k)', k'] Mb
+                # with the constant Mb = [-2 W_top; 2 G2'] (_bsub_parts), one product of row vectors.
+                Mb = self._bsub_parts()
+                y = torch.cat([(Knt @ entry[5]).reshape(-1, 1, n * n), k.reshape(-1, 1, m * n)], -1)
+                Mb = Mb.expand(y.shape[0], *Mb.shape[-2:]) if Mb.dim() == 2 else Mb.reshape(-1, *Mb.shape[-2:])
+                rhs = torch.baddbmm(r_top.reshape(-1, 1, f), y, Mb).reshape(*k.shape[:-2], f, 1)
             else:
-                rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
+                y_x, y_u = (Knt @ entry[5]).flatten(-2), (Knt @ self.R).flatten(-2)  # K_{k+1}' R K_k, K_{k+1}' R
+                Wt = self.Wt.transpose(-1, -2)                                            # -W_top' (f, n^2)
+                if y_x.dim() == 1 and Wt.dim() == 2:
+                    rhs = torch.addmv(torch.addmv(r_top, Wt, y_x, alpha=-2), self.RDu_t, y_u, alpha=2).unsqueeze(-1)
+                else:
+                    rhs = r_top.unsqueeze(-1) - 2 * (Wt @ y_x.unsqueeze(-1)) + 2 * (self.RDu_t @ y_u.unsqueeze(-1))
             theta = torch.linalg.solve_triangular(self.RFc, rhs, upper=True).squeeze(-1)
             rel = None
             if residual:
@@ -462,9 +501,9 @@ class _Factored:
             Lc, info = torch.linalg.cholesky_ex(At @ A)
             if not bool(info.any()):
                 rt = r.transpose(-1, -2)
-                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                x = _chol_solve((rt @ A).transpose(-1, -2), Lc)
                 res = rt - x.transpose(-1, -2) @ At
-                dx = torch.cholesky_solve((res @ A).transpose(-1, -2), Lc)
+                dx = _chol_solve((res @ A).transpose(-1, -2), Lc)
                 nx = torch.linalg.vector_norm(x, dim=(-2, -1))
                 if bool((torch.linalg.vector_norm(dx, dim=(-2, -1)) <= NORMAL_ACCEPT * nx).all()):
                     return x + dx
@@ -495,9 +534,9 @@ class _Factored:
                 # Matrix-vector products as row-vector products (much faster batched on CPU): A'v = (v'A)'.
                 At = A.transpose(-1, -2)
                 rt = r.transpose(-1, -2)
-                x = torch.cholesky_solve((rt @ A).transpose(-1, -2), Lc)
+                x = _chol_solve((rt @ A).transpose(-1, -2), Lc)
                 for _ in range(2):
-                    dx = torch.cholesky_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
+                    dx = _chol_solve(((rt - x.transpose(-1, -2) @ At) @ A).transpose(-1, -2), Lc)
                     x = x + dx
                 if bool((torch.linalg.vector_norm(dx, dim=(-2, -1))
                          <= NORMAL_ACCEPT * torch.linalg.vector_norm(x, dim=(-2, -1))).all()):
@@ -519,7 +558,8 @@ class _Factored:
         """Relative least-squares residual ``(*b,)`` of the iteration at ``K_k = K`` solved by ``K_next``."""
         if self.full_rank_F:
             entry = self._bentry(K, Q)
-            res = (entry[2] @ K_next.flatten(-2).unsqueeze(-1)).squeeze(-1) - entry[3]
+            # (A k as the row vector k' A': A' = A_bot.mT is the row-major block of the kept [A_bot, r_bot])
+            res = (K_next.flatten(-2).unsqueeze(-2) @ entry[2].mT).squeeze(-2) - entry[3]
             return torch.linalg.vector_norm(res, dim=-1) / \
                 torch.linalg.vector_norm(entry[7], dim=-1).clamp_min(1e-300)
         A, r = self.matrices(K, Q)
@@ -547,11 +587,14 @@ class _Factored:
             if not A_bot.requires_grad:
                 entry[4]["qr"] = (hh2, tau2)
             nm = A_bot.shape[-1]
-            R2 = hh2[..., :nm, :nm].mT.tril().mT
             A_top = self._kcols(_nograd(entry[5]), _nograd(self.C_Ut), _nograd(self.Wm_t), self.m, self.n, p)
-            top = torch.cat([RD[..., :p, :p], A_top], -1)
-            bot = torch.cat([R2.new_zeros(*R2.shape[:-2], R2.shape[-2], p), R2], -1)
-            RG = torch.cat([top, bot], -2)
+            # RG written block by block into one buffer (the same entries as concatenating the blocks)
+            RG = A_top.new_empty(*A_top.shape[:-2], p + nm, p + nm)
+            RG[..., :p, :p] = RD[..., :p, :p]
+            RG[..., :p, p:] = A_top
+            RG[..., p:, :p] = 0
+            RG[..., p:, p:] = hh2[..., :nm, :nm]
+            RG[..., p:, p:].triu_()
         else:
             A = self._entry(K0.detach(), Q.detach())[2].detach()
             G = torch.cat([RD[..., :, :p], A], -1)
@@ -598,7 +641,7 @@ class _Factored:
         w_u = (-2 * K.transpose(-1, -2) @ self.R).flatten(-2)
         fixed = [P.flatten(-2)[..., iab]] + ([(-2 * BtP.transpose(-1, -2)).flatten(-2)] if self.use_psi else [])
         w = torch.cat(fixed + [w_xx, w_u], -1)                                    # (*b, d)
-        sd = torch.linalg.vector_norm(self.D * w.unsqueeze(-2), dim=-1)           # (*b, L)
+        sd = (self.D2 @ w.square().unsqueeze(-1)).squeeze(-1).sqrt()             # ||D_i diag(w)|| (*b, rows)
         if noise is None:
             noise = torch.randn(sd.shape, generator=generator, dtype=sd.dtype, device=sd.device)
         e = eta.unsqueeze(-1) * sd * noise
@@ -654,6 +697,10 @@ class _Chunked:
         """Per-chunk views of ``z`` (or ``None``), broadcast to ``(*batch, *core)`` with ``core`` trailing dims."""
         if z is None:
             return [None] * len(self.subs)
+        reg = self.__dict__.get("_pieces")
+        if reg is not None and id(z) in reg and reg[id(z)][0] is z:
+            # A tensor joined by iterate: its chunks' own tensors (whose kept per-K entries they key)
+            return list(reg[id(z)][1])
         cs = z.shape[z.dim() - core:]
         zf = z.expand(*self.batch, *cs).reshape(self.batch.numel(), *cs)
         return [zf[i0:i1] for i0, i1 in zip(self.bounds[:-1], self.bounds[1:])]
@@ -718,6 +765,86 @@ class _Chunked:
         out = [s.step(k, q, residual) for s, k, q in zip(self.subs, self._split(K), self._split(Q))]
         return tuple(self._join([o[i] for o in out]) for i in range(4))
 
+    def iterate(self, K0: torch.Tensor, Q: torch.Tensor, tol: float, max_iter: int):
+        """The policy iteration of :func:`learn` outside autograd, chunk by chunk: every chunk runs its iterations in
+        a row (its constants and K-problems stay in the cache), up to a horizon, and the stopping test of
+        :func:`learn` is applied to the batch-wide ``delta_k`` (the largest over the chunks) afterwards; while it
+        has not stopped, every chunk runs one more iteration. The horizon starts at the iteration where the first
+        chunk alone would stop. Iterates, stopping iteration and flags are those of the batch-wide loop (a chunk
+        that ran past the stop is cut back to it). Returns ``(P, K, BtP, K_in, Ks, Ps, iterations, converged,
+        element_converged)`` as :func:`learn`'s loop leaves them (``Ks``, ``Ps``: lists of batch tensors)."""
+        self._sync()
+        C = len(self.subs)
+        Qs = self._split(Q)
+        Kc = [[k] for k in self._split(K0)]          # K_0, K_1, ... of each chunk
+        Pc, Bc = [[] for _ in range(C)], [[] for _ in range(C)]
+        dc = [{} for _ in range(C)]                  # d_el of iteration k (k >= 2) of each chunk
+
+        def d_el(P, P_prev):
+            return torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
+
+        def fill(c):
+            # d_el of the chunk's iterations not yet compared, in one batched call (the same values element by
+            # element as one call per iteration)
+            k0 = 2 + len(dc[c])
+            if k0 <= len(Pc[c]):
+                S = torch.stack(Pc[c][k0 - 2:])
+                dc[c].update(zip(range(k0, len(Pc[c]) + 1), d_el(S[1:], S[:-1]).unbind(0)))
+
+        def stops(delta, delta_prev):
+            theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
+            return delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
+                                                          or (theta < 1 and theta / (1 - theta) * delta < tol)))
+
+        def run(c, upto, alone=False):
+            sub, q, dprev = self.subs[c], Qs[c], math.inf
+            while len(Pc[c]) < upto:
+                P, K, BtP, _ = sub.step(Kc[c][-1], q)
+                Kc[c].append(K)
+                Pc[c].append(P)
+                Bc[c].append(BtP)
+                if alone and len(Pc[c]) >= 2:
+                    d = dc[c][len(Pc[c])] = d_el(P, Pc[c][-2])
+                    delta = float(d.max())
+                    if stops(delta, dprev):
+                        return
+                    dprev = delta
+
+        if CHUNK_HORIZON is None:
+            run(0, max_iter, alone=True)
+        else:
+            run(0, max(1, min(CHUNK_HORIZON, max_iter)))
+        H = len(Pc[0])
+        for c in range(1, C):
+            run(c, H)
+        k, delta_prev, stop = 1, math.inf, None
+        el_conv = torch.zeros(self.batch, dtype=torch.bool, device=K0.device)
+        while True:
+            for c in range(C):
+                fill(c)
+            while k < H:
+                k += 1
+                d = torch.cat([dc[c][k] for c in range(C)]).reshape(self.batch)
+                delta = float(d.max())
+                el_conv = d < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                if stops(delta, delta_prev):
+                    stop = k
+                    el_conv = torch.ones_like(el_conv)
+                    break
+                delta_prev = delta
+            if stop is not None or H >= max_iter:
+                break
+            H += 1
+            for c in range(C):
+                run(c, H)
+        it = H if stop is None else stop
+        Ks = [self._join([Kc[c][j] for c in range(C)]) for j in range(it + 1)]
+        Ps = [self._join([Pc[c][j] for c in range(C)]) for j in range(it)]
+        BtP = self._join([Bc[c][it - 1] for c in range(C)])
+        K_in = Ks[it - 1]
+        self._pieces = {id(K_in): (K_in, [Kc[c][it - 1] for c in range(C)])}
+        return Ps[-1], Ks[-1], BtP, K_in, Ks, Ps, it, stop is not None, el_conv
+
     def residual(self, K: torch.Tensor, Q: torch.Tensor, K_next: torch.Tensor) -> torch.Tensor:
         self._sync()
         return self._join([s.residual(k, q, kn) for s, k, q, kn in
@@ -727,11 +854,17 @@ class _Chunked:
         self._sync()
         if noise is None:
             # The draw of the unchunked solver: one (*batch, rows of D) standard normal tensor.
-            D0 = self.subs[0].D
-            noise = torch.randn(*self.batch, D0.shape[-2], generator=generator, dtype=D0.dtype, device=D0.device)
+            D0 = self.subs[0].RD
+            noise = torch.randn(*self.batch, self.subs[0].rows, generator=generator, dtype=D0.dtype, device=D0.device)
         parts = [self._split(t) for t in (K_prev, K, P, BtP, Q)] + [self._split(eta, 0), self._split(noise, 1)]
         return self._join([s.first_order_error(kp, k, p, b, q, e, generator, z)
                            for s, kp, k, p, b, q, e, z in zip(self.subs, *parts)])
+
+
+def _chol_solve(b: torch.Tensor, Lc: torch.Tensor) -> torch.Tensor:
+    """``torch.cholesky_solve(b, Lc)`` (lower ``Lc``) as its two triangular solves, the same operations without its
+    copies of ``Lc`` and ``b`` (bit for bit the same result)."""
+    return torch.linalg.solve_triangular(Lc.mH, torch.linalg.solve_triangular(Lc, b, upper=False), upper=True)
 
 
 def _factor(data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rtol: float):
@@ -966,6 +1099,18 @@ def model_stability(data: IntervalData, K0: torch.Tensor, *, safety: float = 10.
     radius = lam.abs().max(-1).values
     status = torch.where(absc + margin < 0, 1, torch.where(absc - margin > 0, -1, 0))
     return {"status": status, "abscissa": absc, "margin": margin, "radius": radius}
+
+
+def _pd_certain(P: torch.Tensor, q_definite: bool) -> bool:
+    """True when every (finite, symmetric) ``P : (*b, n, n)`` passes learn's definiteness test for certain: the
+    Cholesky factorisation of ``P - c I`` succeeds, with ``c = 2 PD_RTOL ||P||_F`` (``q_definite``: then
+    ``lambda_min(P) > c - (rounding) > PD_RTOL |lambda_max|``) or ``c = -PD_RTOL ||P||_F / (2 sqrt(n))`` (then
+    ``lambda_min(P) > -PD_RTOL |lambda_max|``). False (decide by the eigenvalues) when one factorisation fails."""
+    n = P.shape[-1]
+    c = torch.linalg.matrix_norm(P) * (2 * PD_RTOL if q_definite else -PD_RTOL / (2 * math.sqrt(n)))
+    M = P.clone()
+    M.diagonal(dim1=-2, dim2=-1).sub_(c.unsqueeze(-1))
+    return not bool(torch.linalg.cholesky_ex(M)[1].any())
 
 
 def _raise_pd(bad: torch.Tensor, lo: torch.Tensor, k: int, hint: str = ""):
@@ -1208,8 +1353,13 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     flat = len(batch) == 0
     el_conv = False if flat else torch.zeros(batch, dtype=torch.bool, device=K0.device)
     P_prev, converged, it, delta_prev = None, False, 0, float("inf")
+    # A chunked batch outside autograd iterates chunk by chunk (_Chunked.iterate: the same iterates and stopping
+    # decision as the loop below, each chunk's constants kept in the cache over its iterations).
+    chunk_major = CHUNK_MAJOR and isinstance(fd, _Chunked) and not needs_grad
+    if chunk_major:
+        P, K, BtP, K_in, Ks, Ps, it, converged, el_conv = fd.iterate(K, Qd, tol, max_iter)
     with torch.set_grad_enabled(not needs_grad and torch.is_grad_enabled()):
-        for it in range(1, max_iter + 1):
+        for it in range(1, (0 if chunk_major else max_iter) + 1):
             K_in = K
             P, K, BtP, _ = fd.step(K, Qd)
             Ks.append(_nograd(K))
@@ -1243,10 +1393,14 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     P_hist = torch.stack(Ps, -3)                                                 # (*b, k, n, n)
     all_fin = bool(torch.isfinite(P_hist).all())
     fin = None if all_fin else torch.isfinite(P_hist).flatten(-2).all(-1)
-    ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
-        fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
-    lo, hi = ev[..., 0], ev[..., -1].abs()
-    bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
+    if all_fin and len(batch) > 0 and P_hist.shape[:-2].numel() >= PD_CHOL_MIN and _pd_certain(P_hist, q_definite):
+        # (every P_k passes, proven by one batched Cholesky factorisation: the eigenvalues are not needed)
+        bad = torch.zeros(P_hist.shape[:-2], dtype=torch.bool, device=P_hist.device)
+    else:
+        ev = torch.linalg.eigvalsh(P_hist if all_fin else torch.where(
+            fin[..., None, None], P_hist, torch.eye(n, dtype=P_hist.dtype, device=P_hist.device)))
+        lo, hi = ev[..., 0], ev[..., -1].abs()
+        bad = (lo <= PD_RTOL * hi) if q_definite else (lo < -PD_RTOL * hi)
     if not all_fin:
         bad = bad | ~fin
         lo = torch.where(fin, lo, torch.full_like(lo, float("nan")))

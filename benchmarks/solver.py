@@ -268,6 +268,12 @@ def consensus_data(batch, substeps=10, camouflage=True):
     return interval_data(tr), s
 
 
+def _data_matrix(data):
+    """The reduced ARRL's data matrix ``D = [dxx w, Ixx, Ixu + Ixpsi]`` (*b, L, d), row-major, as the solver forms it."""
+    U = data.Ixu + data.Ixpsi if data.Ixpsi is not None else data.Ixu
+    return torch.cat([data.dxx * sym_weights(data.n, dtype=data.dxx.dtype), data.Ixx, U.flatten(-2)], -1)
+
+
 def bench_batch(batches, repeat):
     """Throughput of ``learn`` (reduced ARRL) on batches of consensus-size explorations, and its limits.
 
@@ -287,7 +293,10 @@ def bench_batch(batches, repeat):
         Qv, Rv, K0 = _validate(data, s["Q"], s["R"], s["K0"], "reduced")
         fac = L._factor(data, Rv, "reduced", data.batch_shape, L.RANK_RTOL)
         subs = fac.subs if isinstance(fac, L._Chunked) else [fac]
-        Ds = [sf.D for sf in subs]
+        # The data matrix D = [dxx w, Ixx, Ixu + Ixpsi] of each chunk (the solver factors it in place and keeps none).
+        D = _data_matrix(data)
+        bounds = fac.bounds if isinstance(fac, L._Chunked) else [0, D.shape[0]]
+        Ds = [D[i0:i1].contiguous() for i0, i1 in zip(bounds[:-1], bounds[1:])]
         A_bots = [sf.matrices(K0.expand(*sf.RD.shape[:-2], *K0.shape[-2:]),
                               Qv.expand(*sf.RD.shape[:-2], *Qv.shape[-2:]))[0][..., sf.f:, :] for sf in subs]
         sets[b] = (data, s)
@@ -442,6 +451,9 @@ def main(argv=None):
         learn_over_care_n16=lc["learn_over_care"],
         **{f"batch{b}_over_batch1_throughput": bt[b]["systems_per_s"] / bt[1]["systems_per_s"]
            for b in batches if b > 1},
+        # The same ratios in CPU time (best run each): a 0.6 s batch-1024 call is descheduled on a loaded machine far
+        # more often than a 2.5 ms batch-1 call, which lowers the wall-time ratio above.
+        **{f"batch{b}_over_batch1_throughput_cpu": bt[b]["cpu_ratio_over_batch1"] for b in batches if b > 1},
         batch_largest=max(batches), learn_profile_n16=prof,
         # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
         # same baselines: the limits of the ratios above.
@@ -457,7 +469,8 @@ def main(argv=None):
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(json.dumps({k: results[k] for k in ("per_iteration_speedup_n16", "learn_over_care_n16",
                                               "batch64_over_batch1_throughput",
-                                              "batch1024_over_batch1_throughput", "per_iteration_speedup_floor_n16",
+                                              "batch1024_over_batch1_throughput", "batch1024_over_batch1_throughput_cpu",
+                                              "per_iteration_speedup_floor_n16",
                                               "floor_over_care_n16",
                                               "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor")
                       + tuple(f"learn_over_qr_limit_n{k}" for k in lq)}, indent=2))
