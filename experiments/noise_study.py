@@ -41,7 +41,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, add_sweep_arguments, check, importable, make_parser, prepare_out, provenance, run,  # noqa: E402
-                     set_threads, write_json)
+                     keep_freed_memory, set_threads, write_json)
 from _noise_report import plots, write_report  # noqa: E402
 from _lqr_ref import lqr_gain  # noqa: E402
 from _report import error_text  # noqa: E402
@@ -260,8 +260,18 @@ def make_sweep(grid: dict, draws: int, probe_seed: int) -> Sweep:
                          interval_s=grid["intervals"], estimator=("ls", "robust"), record_s=(record_s,),
                          probe_seed=(probe_seed,), draw=range(draws))
     return Sweep(STUDY, cells, cell_batch=importable(noise_point), shape=POINT, task_size=draws, root_seed=probe_seed,
-                 version=VERSION, volatile=("learn_s", "ce_s"),
-                 cost=lambda q: q["exploration_s"] / q["interval_s"] * (3 if q["estimator"] == "robust" else 1))
+                 version=VERSION, volatile=("learn_s", "ce_s"), cost=record_cost)
+
+
+def record_cost(q: dict) -> float:
+    """A cell's cost for the sweep's largest-first order: its exploration length, the same for every point of
+    one measured record (algorithm, sigma_rel, exploration_s). The tasks of one record then tie and run one
+    after the other (the sort is stable, the grid is in record order), so the record's measurement and its
+    integral regression (``_measured``: about 0.5 GB for 50 draws of 10 s) are computed once per record
+    instead of once per point. With the per-point cost (intervals x 3 for the regression) the largest-first
+    order interleaved the records and the full run measured 180 times instead of 30 (100 M page faults, more
+    system than user CPU); the results do not depend on the order."""
+    return float(q["exploration_s"])
 
 
 def point_rows(table: list, draws: int) -> tuple:
@@ -361,6 +371,7 @@ def main(argv=None):
     add_sweep_arguments(parser)
     args = parser.parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     out = prepare_out(args.out)
     log = Progress()
     grid = QUICK if args.quick else FULL
