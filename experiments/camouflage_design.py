@@ -43,7 +43,7 @@ from _camouflage_report import report  # noqa: E402
 from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noqa: E402
 from _camouflage_certified import cert_config, certified_checks, frontier, frontier_parts, run_certified  # noqa: E402
 from _common import (Progress, add_sweep_arguments, atomic_path, check, importable, make_parser, prepare_out,  # noqa: E402
-                     provenance, run, set_threads, write_json)
+                     provenance, run, keep_freed_memory, set_threads, write_json)
 from _report import write_report  # noqa: E402
 
 from arrl_torch import ScalarCamouflage, paper_camouflage  # noqa: E402
@@ -519,6 +519,7 @@ def make_designs(P, cfg, seed, out, log):
 def main(argv=None):
     args = parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     if args.report_only:
         return rerender(args)
     if args.sweep_seeds:

@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, check, detector_monte_carlo, make_parser, prepare_out, provenance, rel_fro, run,  # noqa: E402
-                     set_threads, write_json)
+                     keep_freed_memory, set_threads, write_json)
 from _consensus_report import figures, write_report  # noqa: E402
 from _lqr_ref import lqr_gain  # noqa: E402
 from _report import yes_no  # noqa: E402
@@ -221,6 +221,7 @@ def acceptance(r: dict) -> dict:
 def main(argv=None):
     args = parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     progress = Progress()
     cfg = config_for(args)
     out = prepare_out(args.out)

@@ -35,8 +35,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _common import (Progress, check, make_parser, prepare_out, provenance, pyplot, run, set_threads,  # noqa: E402
-                     write_json, write_text)
+from _common import (Progress, check, keep_freed_memory, make_parser, prepare_out, provenance, pyplot, run,  # noqa: E402
+                     set_threads, write_json, write_text)
 from _lqr_ref import lqr_gain  # noqa: E402
 from _plots import PNG_OPTIONS, tight_layout  # noqa: E402
 
@@ -417,6 +417,7 @@ def acceptance(res) -> dict:
 def main(argv=None):
     args = parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     progress = Progress()
     cfg = config_for(args)
     out = prepare_out(args.out)

@@ -31,7 +31,8 @@ import numpy as np
 import scipy.linalg as sla
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _common import check, make_parser, prepare_out, provenance, run, set_threads, write_json  # noqa: E402
+from _common import (check, keep_freed_memory, make_parser, prepare_out, provenance, run, set_threads,  # noqa: E402
+                     write_json)
 import _lqr_ref  # noqa: E402
 from _k_table_report import render_report  # noqa: E402
 from _report import write_report  # noqa: E402
@@ -165,6 +166,7 @@ def main(argv=None):
     ap = make_parser(__doc__.splitlines()[0], default_out="results/k_table_investigation")
     args = ap.parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     SCIPY_ROUTE[0] = bool(args.quick)
     rng = np.random.default_rng(args.seed)
     out = prepare_out(args.out)

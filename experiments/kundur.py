@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, check, design_detectors, make_parser, prepare_out, provenance, rel_fro, run,  # noqa: E402
-                     set_threads, write_json)
+                     keep_freed_memory, set_threads, write_json)
 from _intervals import add_rows, pick, trapezoid_data  # noqa: E402
 from _kundur_figures import figures  # noqa: E402
 from _kundur_report import write_report  # noqa: E402
@@ -393,6 +393,7 @@ def nonlinear_attack(nl, nl_runs, A, s, cfg, progress):
 def main(argv=None):
     args = parse_args(argv)
     set_threads(args.threads)
+    keep_freed_memory()
     progress = Progress()
     cfg = config_for(args)
     out = prepare_out(args.out)

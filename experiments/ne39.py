@@ -38,7 +38,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _common import (Progress, atomic_path, check, design_detectors, finish, make_parser, provenance, rel_fro,  # noqa: E402
-                     set_threads, to_jsonable, write_json)
+                     keep_freed_memory, set_threads, to_jsonable, write_json)
 from _intervals import add_rows, pick  # noqa: E402
 from kundur import fit_power_law, scaled_probe  # noqa: E402
 import _ne39_plots as plots  # noqa: E402
@@ -739,6 +739,7 @@ def main(argv=None):
         plots.write_report(args.out / "report.md", r, r["config"])
         return r
     set_threads(args.threads)
+    keep_freed_memory()
     progress, cfg = Progress(), config_for(args)
     command = ["python", "experiments/ne39.py"] + (list(argv) if argv is not None else sys.argv[1:])
     with RunFolder(args.out, command=command, spec=cfg, threads=args.threads, log=progress) as run:

@@ -69,7 +69,7 @@ else:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from _common import pyplot  # noqa: E402
+from _common import keep_freed_memory, pyplot  # noqa: E402
 from _plots import PNG_OPTIONS, tight_layout  # noqa: E402
 
 from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSystem, ShapeError, SumOfSines,  # noqa: E402
@@ -508,6 +508,7 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    keep_freed_memory()
     t0 = time.perf_counter()
     load_start = list(os.getloadavg())
     command = ["python", "experiments/random_plants.py"] + (list(argv) if argv is not None else sys.argv[1:])

@@ -36,7 +36,8 @@ import scipy.linalg
 import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _common import Progress, complete_folders, make_parser, prepare_out, single_thread, write_json  # noqa: E402
+from _common import (Progress, complete_folders, keep_freed_memory, make_parser, prepare_out, single_thread,  # noqa: E402
+                     write_json)
 
 import control  # noqa: E402
 
@@ -320,6 +321,7 @@ def main(argv=None):
     parser.add_argument("--report-only", action="store_true", help="re-render DIR/report.md from DIR/results.json")
     args = parser.parse_args(argv)
     single_thread()
+    keep_freed_memory()
     out = prepare_out(args.out)
     if args.report_only:
         import json

@@ -11,7 +11,9 @@ before each: torch's default dtype, its global random state, NumPy's and Python'
 matplotlib's rc settings, the warning filters (so each study shows its own warnings) and the open
 output-folder list of ``experiments/_common.py``. ``--processes`` runs each study in its own process instead
 (the full run's default in ``tools/reproduce.sh``). A study that exits non-zero or raises is reported as
-failed (its traceback printed) and the next study runs.
+failed (its traceback printed) and the next study runs. Each study sets glibc's allocator to keep freed
+memory itself (``keep_freed_memory`` of ``experiments/_common.py``, called by every study's ``main()``): the
+same allocator settings whether a study runs here, in its own process or on its own.
 """
 from __future__ import annotations
 
@@ -46,27 +48,6 @@ STUDIES = (
 def study_argv(name: str, script: str, extra, out: pathlib.Path, threads: int, quick: bool) -> list:
     """The command-line arguments of one study (after the script)."""
     return [*extra, "--out", str(out / name), "--threads", str(threads), *(["--quick"] if quick else [])]
-
-
-def keep_freed_memory() -> bool:
-    """Tell glibc's allocator to keep freed memory for reuse in this process (the in-process run of every
-    study): large blocks from the heap instead of fresh ``mmap`` pages (threshold 32 MiB, glibc's largest) and
-    no trimming of the heap top below 1 GiB. Every study allocates and frees its trajectories and data
-    matrices again and again; with the defaults each reallocation faults its pages in anew. Measured on
-    kundur, noise_study, defences and ne39 run together: minor page faults 545,000 -> 265,000, system CPU
-    1.6 -> 0.9 s; the results are the same (allocation does not change what is computed). Returns whether
-    the settings took (False off glibc: nothing is changed)."""
-    import ctypes
-    import ctypes.util
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
-    ok = [mallopt(M_MMAP_THRESHOLD, 32 * 1024 * 1024), mallopt(M_TRIM_THRESHOLD, 1024 * 1024 * 1024),
-          mallopt(M_TOP_PAD, 64 * 1024 * 1024)]
-    return all(ok)
 
 
 def _cpu_seconds() -> float:
@@ -185,8 +166,6 @@ def main(argv=None, studies=STUDIES, experiments: pathlib.Path = EXPERIMENTS) ->
     cwd = os.getcwd()
     os.chdir(ROOT)                            # the scripts run from the checkout, as tools/reproduce.sh runs them
     baseline = None if args.processes else _Baseline()
-    if not args.processes:
-        keep_freed_memory()
     names, status = [], []
     try:
         for name, script, extra in studies:
