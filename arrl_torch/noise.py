@@ -69,6 +69,7 @@ from ._checks import broadcast_shapes
 __all__ = ["white_process_noise", "measure", "noise_scale", "head", "INTEGRAL_MODELS"]
 
 INTEGRAL_MODELS = ("exact_plus_noise", "trapezoid")
+_CHUNK_ELEMENTS = 1 << 19    # measure(): elements of one draw-chunk's largest temporary (4 MB of float64)
 
 
 def _generator(seed: int) -> torch.Generator:
@@ -223,35 +224,67 @@ def measure(traj: Trajectory, *, sigma_rel: float = 0.0, sigma=None, input_sigma
     y = x + e
     uy = u + eu
     noisy_x = bool((s_x > 0).any())
-    psiy = None
-    if psi is not None:
-        if noisy_x:
-            if camouflage is None:
-                raise ParameterError("camouflage: the trajectory carries a camouflage record and the state is noisy; "
-                                 "pass the camouflage F(t) so the learner's record F(t) y can be formed")
-            F = torch.stack([camouflage(t) for t in traj.t], -3)              # (S+1, m, n) or (*b, S+1, m, n)
-            psiy = psi + (F @ e.unsqueeze(-1)).squeeze(-1)
-        else:
-            psiy = psi.expand(*lead, *psi.shape)
+    F = None
+    if psi is not None and noisy_x:
+        if camouflage is None:
+            raise ParameterError("camouflage: the trajectory carries a camouflage record and the state is noisy; "
+                             "pass the camouflage F(t) so the learner's record F(t) y can be formed")
+        F = torch.stack([camouflage(t) for t in traj.t], -3)                  # (S+1, m, n) or (*b, S+1, m, n)
     h = traj.dt
-
-    def integ(exact, z_meas, z_true):
-        meas = _trap(z_meas, h)
-        if integrals == "trapezoid":
-            return meas
-        return exact + (meas - _trap(z_true, h))
-
-    xu = lambda a, b: (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
     S = traj.Ixx.shape[-2]
-    Ixx = integ(traj.Ixx, sym_quad(y), sym_quad(x))
-    Ixu = integ(traj.Ixu.flatten(-2), xu(y, uy), xu(x, u))
-    Ixu = Ixu.reshape(*Ixu.shape[:-2], S, n, m)
-    Ix = integ(traj.Ix, y, x)
-    Iu = integ(traj.Iu, uy, u)
-    Ixpsi = Ipsi = None
-    if psi is not None:
-        Ixpsi = integ(traj.Ixpsi.flatten(-2), xu(y, psiy), xu(x, psi)).reshape(Ixu.shape)
-        Ipsi = integ(traj.Ipsi, psiy, psi)
+    xu = lambda a, b: (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
+    exact = integrals != "trapezoid"
+    # The noise-free terms (no draws dimension): their trapezoidal integrals once.
+    true = dict(Ixx=_trap(sym_quad(x), h), Ixu=_trap(xu(x, u), h), Ix=_trap(x, h), Iu=_trap(u, h)) if exact else {}
+    if psi is not None and exact:
+        true.update(Ixpsi=_trap(xu(x, psi), h), Ipsi=_trap(psi, h))
+
+    def integ(name, z_meas):
+        meas = _trap(z_meas, h)
+        if not exact:
+            return meas
+        flat = getattr(traj, name).flatten(-2) if name in ("Ixu", "Ixpsi") else getattr(traj, name)
+        return flat + (meas - true[name])
+
+    psiy = None
+    if psi is not None and F is None:
+        psiy = psi.expand(*lead, *psi.shape)
+
+    def measured(rows) -> dict:
+        """The measured integrals (and the camouflage record ``psi`` when it is noisy) of the draws ``rows``
+        (a slice of the draws dimension; ``None``: the whole batch)."""
+        pick = (lambda z: z) if rows is None else (lambda z: z[rows])
+        yc, uc = pick(y), pick(uy)
+        out = dict(Ixx=integ("Ixx", sym_quad(yc)), Ixu=integ("Ixu", xu(yc, uc)), Ix=integ("Ix", yc),
+                   Iu=integ("Iu", uc))
+        if psi is not None:
+            pc = pick(psiy) if F is None else psi + (F @ pick(e).unsqueeze(-1)).squeeze(-1)
+            if F is not None:
+                out["psi"] = pc
+            out["Ixpsi"], out["Ipsi"] = integ("Ixpsi", xu(yc, pc)), integ("Ipsi", pc)
+        return out
+
+    # Monte Carlo draws a few at a time (every operation is per draw and per sample: the same numbers as all at
+    # once): the products and their trapezoids are temporaries of a few MB instead of the whole batch's size (a
+    # full noise-study record, 50 draws of 10,000 samples, made about 1.6 GB of them per call, each a fresh
+    # allocation whose pages the kernel faults in).
+    if draws is None:
+        res = measured(None)
+    else:
+        per_draw = (y[0].numel() // n) * max(n * (n + 1) // 2, n * m)     # elements of the largest temporary
+        step = max(1, _CHUNK_ELEMENTS // max(1, per_draw))
+        res = {}
+        for lo in range(0, draws, step):
+            for name, v in measured(slice(lo, lo + step)).items():
+                if name not in res:
+                    res[name] = v.new_empty(draws, *v.shape[1:])
+                res[name][lo:lo + v.shape[0]] = v
+    Ixx, Ix, Iu = res["Ixx"], res["Ix"], res["Iu"]
+    Ixu = res["Ixu"].reshape(*res["Ixu"].shape[:-2], S, n, m)
+    if F is not None:
+        psiy = res["psi"]
+    Ixpsi = None if psi is None else res["Ixpsi"].reshape(Ixu.shape)
+    Ipsi = res.get("Ipsi")
     out = Trajectory(t=traj.t, x=y, u=uy, psi=psiy, Ixx=Ixx, Ixu=Ixu, Ixpsi=Ixpsi, Ix=Ix, Iu=Iu, Ipsi=Ipsi)
     # broadcast everything to a common batch (u, psi may lack the draws dim when noise-free)
     batch = broadcast_shapes(y.shape[:-2], Ixx.shape[:-2], uy.shape[:-2])

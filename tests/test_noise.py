@@ -146,6 +146,24 @@ def test_input_noise_and_camouflage_record(consensus_traj):
     assert data.L == 4 and data.batch_shape == (2,)
 
 
+@pytest.mark.parametrize("chunk", [1, 4400, 1 << 30])
+def test_a_draw_does_not_depend_on_the_others(monkeypatch, chunk):
+    """With one seed per draw, draw i's record is that of measuring it alone, whatever the draws beside it and
+    however many draws measure() forms at a time (its temporaries: a few draws at a time)."""
+    import arrl_torch.noise as noise
+    system, st = consensus_network("printed")
+    F = paper_camouflage(6)
+    traj = simulate(system, st["x0"], dt=1e-3, n_samples=60, substeps=1,
+                    probe=SumOfSines.random(6, n_sines=4, seed=1), camouflage=F)
+    seeds = [11, 12, 13, 14, 15]
+    monkeypatch.setattr(noise, "_CHUNK_ELEMENTS", chunk)       # 1: a draw at a time; 4400: 2 (61 x 36 a draw)
+    both = measure(traj, sigma_rel=1e-3, input_sigma_rel=1e-3, seed=seeds, camouflage=F)
+    for i, s in enumerate(seeds):
+        one = measure(traj, sigma_rel=1e-3, input_sigma_rel=1e-3, seed=[s], camouflage=F)
+        for name in ("x", "u", "psi", "Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"):
+            assert torch.equal(getattr(both, name)[i], getattr(one, name)[0]), (name, i)
+
+
 def test_measure_rejects_unknown_model(consensus_traj):
     with pytest.raises(ValueError, match="integrals"):
         measure(consensus_traj, sigma_rel=1e-3, integrals="simpson")
