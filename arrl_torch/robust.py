@@ -65,7 +65,7 @@ import torch
 from ._checks import ShapeError
 from .data import IntervalData, interval_data
 from .learn import LearnResult, learn
-from .linalg import sym_pairs, sym_quad
+from .linalg import sym_pairs
 from .simulate import Trajectory
 from .errors import ParameterError
 from ._checks import broadcast_shapes
@@ -129,28 +129,38 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
         raise ParameterError("traj: has no interval integrals; simulate with integrals=True")
     n, m = traj.n, traj.m
     p = n * (n + 1) // 2
-    Ixv = traj.Ixu + traj.Ixpsi if (total_input and traj.Ixpsi is not None) else traj.Ixu
-    per = torch.cat([traj.Ixx, Ixv.flatten(-2)], -1)                                # (*b, S, p + nm)
-    C = torch.cat([torch.zeros_like(per[..., :1, :]), per.cumsum(-2)], -2)          # (*b, S+1, p + nm)
-    z = sym_quad(traj.x)                                                            # (*b, S+1, p)
-    batch = broadcast_shapes(C.shape[:-2], z.shape[:-2])
-    C = C.expand(*batch, *C.shape[-2:])
-    z = z.expand(*batch, *z.shape[-2:])
-    t = (traj.t - traj.t[0]).to(C)
-    extra = [torch.ones_like(C[..., :1])]
-    if drift:
-        extra.append(t.reshape(-1, 1).expand(*C.shape[:-1], 1))
-    E = torch.cat(extra, -1)
-    ne = E.shape[-1]
-    if C.shape[-2] < p + n * m + ne:
-        raise ShapeError(f"traj: {C.shape[-2]} samples cannot determine {p + n * m + ne} coefficients per "
+    q = p + n * m
+    S1 = traj.x.shape[-2]
+    batch = broadcast_shapes(traj.Ixx.shape[:-2], traj.Ixu.shape[:-3], traj.x.shape[:-2],
+                             *(() if traj.Ixpsi is None else (traj.Ixpsi.shape[:-3],)))
+    ne = 2 if drift else 1
+    if S1 < q + ne:
+        raise ShapeError(f"traj: {S1} samples cannot determine {q + ne} coefficients per "
                          f"output; record more samples")
-    # One QR of the scaled [E C z]: every column's sub-problem min ||[E C_S] g - z_col|| has the same
-    # solution as the tiny problem on the triangular factor (X_S = Q R[:, S] exactly).
-    X = torch.cat([E, C], -1)
-    sc = X.abs().amax(-2, keepdim=True).clamp_min(1e-300)
-    Rall = _cholqr2_r(torch.cat([X / sc, z], -1))
-    k = X.shape[-1]
+    # One QR of the scaled [E C z] (E = [1, t], C the cumulative integrals, z = q(x)): every column's
+    # sub-problem min ||[E C_S] g - z_col|| has the same solution as the tiny problem on the triangular factor
+    # (X_S = Q R[:, S] exactly). [E C z] is formed in one buffer, column block by column block (the cumulative
+    # sums and the scaling in place): the only large allocation besides the factorisation's.
+    k = ne + q
+    M = traj.x.new_empty(*batch, S1, k + p)
+    M[..., 0] = 1.0
+    if drift:
+        M[..., 1] = (traj.t - traj.t[0]).to(M)
+    C = M[..., ne:k]
+    C[..., 0, :] = 0.0
+    C[..., 1:, :p] = traj.Ixx
+    Cv = C[..., 1:, p:].unflatten(-1, (n, m))
+    if total_input and traj.Ixpsi is not None:
+        torch.add(traj.Ixu, traj.Ixpsi, out=Cv)
+    else:
+        Cv.copy_(traj.Ixu)
+    C[..., 1:, :].cumsum_(-2)
+    X = M[..., :k]
+    sc = torch.maximum(X.amax(-2, keepdim=True), X.amin(-2, keepdim=True).neg()).clamp_min(1e-300)  # max |X|
+    X.div_(sc)
+    for j, (a, b) in enumerate(zip(*(v.tolist() for v in sym_pairs(n, M.device)))):   # z = q(x), by column
+        torch.mul(traj.x[..., a], traj.x[..., b], out=M[..., k + j])
+    Rall = _cholqr2_r(M)
     RX, Rz = Rall[..., :k, :k], Rall[..., :k, k:]
     scale = sc.squeeze(-2)                                                          # (*b, k)
     if structure == "full":
