@@ -176,14 +176,19 @@ def set_threads(threads: int) -> int:
 
 def keep_freed_memory() -> bool:
     """Tell glibc's allocator to keep freed memory for reuse in this process (every study's ``main()`` calls it,
-    as it calls :func:`set_threads`; the package never does: ``mallopt`` is process-wide): large blocks from the
-    heap instead of fresh ``mmap`` pages (threshold 32 MiB, glibc's largest) and no trimming of the heap top
-    below 1 GiB. The studies allocate and free their trajectories and data matrices (tens to hundreds of MB at
-    a Monte Carlo batch) again and again; with glibc's defaults every such block is a fresh ``mmap`` returned
-    by ``munmap`` on free, so each reallocation faults its pages in anew, in kernel time. Measured on kundur,
-    noise_study, defences and ne39 run together in one process (``--quick``): minor page faults 545,000 ->
-    265,000, system CPU 1.6 -> 0.9 s; the results are the same (allocation does not change what is
-    computed). Returns whether the settings took (False off glibc: nothing is changed)."""
+    as it calls :func:`set_threads`; the package never does: ``mallopt`` is process-wide): every block from the
+    heap, none from fresh ``mmap`` pages, and no trimming of the heap top below 1 GiB.
+
+    The studies allocate and free trajectories, records and data matrices of tens to hundreds of MB (a Monte
+    Carlo batch) again and again. With glibc's defaults each block above the mmap threshold (dynamic, at most
+    32 MiB) is a fresh ``mmap`` returned by ``munmap`` on free, so every reallocation faults its pages in anew,
+    in kernel time; raising the threshold to its maximum (32 MiB) still leaves the larger blocks to ``mmap``,
+    so ``mmap`` is switched off (``M_MMAP_MAX = 0``). Measured with ``/usr/bin/time -v``, one full run each
+    (glibc defaults; 32 MiB threshold only; mmap off): ``experiments/defences.py`` 19.1 M / 15.7 M / 3.7 M
+    minor faults, 36 / 31 / 7.5 s system CPU, peak RSS 4.32 / 4.32 / 4.42 GB; ``experiments/noise_study.py``
+    (with this session's library changes) 5.1 M (32 MiB) / 1.1 M faults, 10.1 / 2.8 s system, 2.65 / 3.03 GB.
+    The results are the same bit for bit (allocation does not change what is computed). Returns whether the
+    settings took (False off glibc: nothing is changed)."""
     import ctypes
     import ctypes.util
     try:
@@ -191,9 +196,9 @@ def keep_freed_memory() -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
-    ok = [mallopt(M_MMAP_THRESHOLD, 32 * 1024 * 1024), mallopt(M_TRIM_THRESHOLD, 1024 * 1024 * 1024),
-          mallopt(M_TOP_PAD, 64 * 1024 * 1024)]
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -2, -3, -4
+    ok = [mallopt(M_MMAP_THRESHOLD, 32 * 1024 * 1024), mallopt(M_MMAP_MAX, 0),
+          mallopt(M_TRIM_THRESHOLD, 1024 * 1024 * 1024), mallopt(M_TOP_PAD, 64 * 1024 * 1024)]
     return all(ok)
 
 
