@@ -109,8 +109,13 @@ class ResidualChi2Detector:
         """(runs, T + 1, n), zero at ``k = 0``."""
         sub = self.subtract_watermark if with_watermark is None else with_watermark
         v = rec.u + (rec.w if sub else 0.0)
-        r = rec.y[:, 1:] - rec.y[:, :-1] @ self.Ad.T - v @ self.Bd.T
-        return torch.cat([torch.zeros_like(rec.y[:, :1]), r], 1)
+        # Written into the result (the differences in place): a run's record is hundreds of MB at a Monte Carlo
+        # batch, and every whole-record temporary is freshly allocated and page-faulted.
+        out = rec.y.new_empty(*rec.y.shape[:1], rec.y.shape[1], rec.y.shape[2])
+        out[:, 0] = 0.0
+        torch.sub(rec.y[:, 1:], rec.y[:, :-1] @ self.Ad.T, out=out[:, 1:])
+        out[:, 1:].sub_(v @ self.Bd.T)
+        return out
 
     def per_sample(self, rec: OperationRecord) -> torch.Tensor:
         r = self.residuals(rec)
