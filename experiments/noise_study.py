@@ -204,7 +204,7 @@ def _camouflage_on_record(algorithm: str, record_s: float, probe_seed: int):
     return FunctionCamouflage(lambda t: table[float(t)], 6, 6)
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=1)             # the tasks of one record run one after the other (record_cost)
 def _measured(algorithm: str, sigma_rel: float, exploration_s: float, record_s: float, probe_seed: int,
               seeds: tuple):
     """The measured record of the draws (``len(seeds)`` of them) and its cumulative-integral regression."""
