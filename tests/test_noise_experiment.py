@@ -65,3 +65,16 @@ def test_noise_draws_do_not_depend_on_their_task():
     both = ns.measure(clean, sigma_rel=1e-3, seed=a[1:])
     alone = ns.measure(clean, sigma_rel=1e-3, seed=[a[2]])
     assert torch.equal(both.x[1], alone.x[0]) and torch.equal(both.Ixx[1], alone.Ixx[0])
+
+
+def test_the_points_of_one_record_run_together():
+    """In the sweep's largest-first order the tasks of one measured record (algorithm, sigma_rel, exploration)
+    are consecutive, so the record is measured once (the _measured cache keeps one): 30 records in the full
+    grid, 30 changes of record along the 180 tasks."""
+    import sys
+    sys.path.insert(0, str(SCRIPT.parent))
+    import noise_study as ns
+    tasks = sorted(ns.make_sweep(ns.FULL, 50, 0).tasks(), key=lambda t: -t.cost)   # run_sweep's order
+    rec = [tuple(t.params[0][k] for k in ("algorithm", "sigma_rel", "exploration_s")) for t in tasks]
+    changes = 1 + sum(a != b for a, b in zip(rec, rec[1:]))
+    assert len(tasks) == 180 and len(set(rec)) == 30 and changes == 30
