@@ -1553,7 +1553,9 @@ def learn_unfactored(data: IntervalData, Q, R, K0, *, algorithm: str = "alg1", i
         Theta = torch.cat(cols, -1)
         Qk = Q + KtR @ K
         Phi = -(Mxx @ vec(Qk).unsqueeze(-1))
-        sol = torch.linalg.lstsq(Theta, Phi).solution.squeeze(-1)
+        # (SVD on the CPU: the default "gelsy" gave results differing at the rounding level from call to call)
+        sol = torch.linalg.lstsq(Theta, Phi, driver="gelsd" if Theta.device.type == "cpu" else None
+                                 ).solution.squeeze(-1)
         p = n * (n + 1) // 2
         K = sol[p:p + n * m].reshape(n, m).transpose(-1, -2)   # vec (column-stacking) of K (m x n)
     return K

@@ -117,7 +117,9 @@ def data_operator(data: IntervalData) -> DataOperator:
     if rank < p + n * m:
         raise RankConditionError(f"data: [Ixx Ixv] of shape {tuple(X.shape)} has rank {rank}, {p + n * m} needed; "
                                  f"collect at least {p + n * m - rank} more independent intervals")
-    G = torch.linalg.lstsq(X / sc, d.dxx).solution / sc.transpose(-1, -2)     # (*b, p + nm, p)
+    # (Householder QR, "gels": X has full column rank here. The CPU default "gelsy", QR with column pivoting, gave
+    # results differing at the rounding level from call to call on the same input.)
+    G = torch.linalg.lstsq(X / sc, d.dxx, driver="gels").solution / sc.transpose(-1, -2)     # (*b, p + nm, p)
     w = sym_weights(n, dtype=X.dtype, device=X.device)
     # dxx = X G  =>  dxx (w*sP) = X (G (w*sP)); matching the coefficients of X (full column rank):
     #   w*sH = G_top (w*sP),  2 PB.flatten() = G_bot (w*sP).

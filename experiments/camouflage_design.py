@@ -153,7 +153,7 @@ def project_on_fourier(P: DesignProblem, cam, K: int) -> torch.Tensor:
     probe = FourierCamouflage(torch.zeros(1, P.m, P.n, 2 * K + 1, **DT64), 1.0, tg[:2], t0=P.t0, T_window=P.T_explore)
     basis = probe._basis(tg)                                         # (T, 2K+1)
     F = torch.stack([cam(t).reshape(P.m * P.n) for t in tg])         # (T, mn)
-    coef = torch.linalg.lstsq(basis, F).solution                     # (2K+1, mn)
+    coef = torch.linalg.lstsq(basis, F, driver="gels").solution      # (2K+1, mn), full column rank
     return coef.T.reshape(P.m, P.n, 2 * K + 1)
 
 

@@ -54,6 +54,19 @@ def test_every_tensor_constructor_names_its_device():
     assert not bad, "\n".join(bad)
 
 
+def test_every_least_squares_names_its_driver():
+    # torch.linalg.lstsq's CPU default ("gelsy", QR with column pivoting) gave results differing at the rounding
+    # level from call to call on the same input: every call in the package names a reproducible driver.
+    bad = []
+    for p in _modules():
+        for node in ast.walk(ast.parse(p.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "lstsq"
+                    and isinstance(node.func.value, ast.Attribute) and node.func.value.attr == "linalg"
+                    and not any(k.arg == "driver" for k in node.keywords)):
+                bad.append(f"{p.relative_to(PKG)}:{node.lineno}: torch.linalg.lstsq(...) without driver=")
+    assert not bad, "\n".join(bad)
+
+
 def test_not_excluded_needlessly():
     clean = [m for m in EXCLUDED if (PKG / m).exists() and not _offences(PKG / m)]
     assert not clean, f"these modules now pass the device check: remove them from EXCLUDED: {clean}"

@@ -52,6 +52,16 @@ def test_data_operator_matches_model(consensus_data):
     np.testing.assert_allclose(op.PB(P).numpy(), P.numpy() @ B, atol=OPERATOR_RTOL * np.abs(P.numpy() @ B).max())
 
 
+def test_value_iteration_is_reproducible(consensus_data):
+    # The same data, the same result bit for bit, call after call (LAPACK's default least squares on the CPU,
+    # QR with column pivoting, differed at the rounding level from one call to the next).
+    _, st, data, _ = consensus_data
+    ops = [data_operator(data) for _ in range(3)]
+    assert all(torch.equal(ops[0].Gamma_H, o.Gamma_H) and torch.equal(ops[0].Gamma_B, o.Gamma_B) for o in ops)
+    Ks = [learn_value_iteration(data, st["Q"], st["R"], stop_when_stabilizing=True).K for _ in range(2)]
+    assert torch.equal(Ks[0], Ks[1])
+
+
 def test_learn_refuses_zero_gain_on_consensus(consensus_data):
     _, st, data, _ = consensus_data
     with pytest.raises(StabilityError, match="K0"):
