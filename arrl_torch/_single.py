@@ -16,7 +16,6 @@ up to rounding (a different BLAS sums in a different order).
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Optional
 
 import numpy as np
@@ -129,7 +128,7 @@ def _lower_mask(n: int, db: int) -> np.ndarray:
     the column of the pair ``(a, b)`` (``i <= pos(a, b)``), cached per size."""
     key = (n, db)
     if key not in _MASK:
-        from .learn import _full_index
+        from .linalg import _full_index
         pos = _full_index(n, "cpu").numpy()
         _MASK[key] = (np.arange(db)[None, :] <= pos[:, None]).astype(np.float64)
         if len(_MASK) > 16:
@@ -150,7 +149,7 @@ class Single:
     QR of the whole K-problem."""
 
     def __init__(self, data, R: torch.Tensor, algorithm: str):
-        from .learn import _full_index, _sym_weights_cached
+        from .linalg import _full_index, _sym_weights_cached
         n, m = data.n, data.m
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p, self.f, self.nm = n, m, p, p, nm
@@ -281,7 +280,7 @@ class Single:
                           eta: float) -> float:
         """:meth:`arrl_torch.learn._Factored.first_order_error` (the same random draw: torch's generator, seed
         12345)."""
-        from .learn import _sym_gather
+        from .linalg import _sym_gather
         n, f, nm, p = self.n, self.f, self.nm, self.p
         iab, half = (z.numpy() for z in _sym_gather(n, "cpu", torch.float64))
         e = self.entry(K_prev, Q)
@@ -329,13 +328,13 @@ def _definite(P: np.ndarray, strict: bool, rtol: float) -> bool:
 
 
 def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, algorithm: str, tol: float,
-                 max_iter: int, rank_rtol: float, accuracy_tol: float, estimate_error: bool, data_err: float,
-                 q_definite: bool, check_stability: bool):
-    """:func:`arrl_torch.learn.learn` for one regular problem (see the module docstring), or ``None``: the
-    general path then solves it (and reports what this path does not)."""
-    import importlib
-    L = importlib.import_module(__package__ + ".learn")    # (the package exports the function under that name)
-    n, m = data.n, data.m
+                 max_iter: int, rank_rtol: float, estimate_error: bool, data_err: float, q_definite: bool,
+                 stall_tol: float, stall_ratio: float, pd_rtol: float, error_safety: float) -> Optional[dict]:
+    """The numbers of :func:`arrl_torch.learn.learn` for one regular problem (see the module docstring), with
+    its stopping rule (``tol``, ``stall_tol``, ``stall_ratio``), definiteness tolerance and error-estimate safety
+    factor; or ``None``: the general path then solves the problem (and reports what this path does not). Returns
+    the arrays ``K``, ``P``, ``K_history``, ``P_history``, and ``iterations``, ``converged``, ``residual``,
+    ``cond``, ``rank``, ``K_error_estimate`` (None unless ``estimate_error``) and the data error ``eta``."""
     sol = Single(data, R, algorithm)
     if not sol.ok:
         return None
@@ -343,11 +342,6 @@ def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, al
     cond = sol.rank_cond(K, Qn)
     if not (cond * rank_rtol < 1e-3):
         return None                                        # near the rank threshold: the exact test is there
-    p, nm = sol.p, sol.nm
-    required = p + nm
-    what = f"{L._WHAT[algorithm]} (n={n}, m={m}, L={data.L} intervals)"
-    if cond > L.COND_WARN:
-        warnings.warn(L._cond_message(what, cond, ""), L.ConditioningWarning, stacklevel=3)
     Ks, Ps = [K], []
     P_prev, converged, it, delta_prev = None, False, 0, math.inf
     el_conv = False
@@ -363,39 +357,22 @@ def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, al
         if P_prev is not None:
             num, den = np.linalg.norm(P - P_prev), np.linalg.norm(P)
             delta = float(num / max(den, 1e-300))
-            el_conv = delta < max(tol, L.STALL_TOL if delta > L.STALL_RATIO * delta_prev else tol)
+            el_conv = delta < max(tol, stall_tol if delta > stall_ratio * delta_prev else tol)
             theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
-            if delta < tol or (delta < L.STALL_TOL and (delta > L.STALL_RATIO * delta_prev
-                                                        or (theta < 1 and theta / (1 - theta) * delta < tol))):
+            if delta < tol or (delta < stall_tol and (delta > stall_ratio * delta_prev
+                                                      or (theta < 1 and theta / (1 - theta) * delta < tol))):
                 converged = el_conv = True
                 break
             delta_prev = delta
         P_prev = P
     P_hist = np.stack(Ps)                                                     # (k, n, n)
-    if not np.isfinite(P_hist).all():
-        return None
-    if not _definite(P_hist, q_definite, L.PD_RTOL):
+    if not np.isfinite(P_hist).all() or not _definite(P_hist, q_definite, pd_rtol):
         return None                                        # the general path decides (and raises or flags)
     rel = sol.residual(K_in, Qn, K)
-    finite = math.isfinite(rel) and bool(np.isfinite(K).all())
-    if not finite:
+    if not (math.isfinite(rel) and bool(np.isfinite(K).all())):
         return None
-    est = None
-    ok = el_conv
-    if estimate_error:
-        eta = max(rel, data_err)
-        est = L.ERROR_SAFETY * sol.first_order_error(K_in, K, P, Qn, eta)
-        if el_conv and not est <= accuracy_tol:
-            warnings.warn(L._accuracy_message(what, est, accuracy_tol, eta, cond), L.AccuracyWarning, stacklevel=3)
-        ok = el_conv and est <= accuracy_tol
-    if not el_conv and not check_stability:
-        warnings.warn(L._INVALID_MESSAGE.format(what=what, where=""), L.AccuracyWarning, stacklevel=3)
-    t = torch.from_numpy                                   # (this path runs on the CPU only: every result is there)
-    f64 = dict(dtype=torch.float64, device="cpu")
-    return L.LearnResult(
-        K=t(K), P=t(P), BtP=None, K_history=t(np.stack(Ks)), P_history=t(P_hist), iterations=it,
-        converged=converged, residual=torch.tensor(rel, **f64),
-        rank=required, required_rank=required, cond=cond, algorithm=algorithm,
-        K_error_estimate=None if est is None else torch.tensor(est, **f64),
-        ok=torch.tensor(bool(ok), device="cpu"), element_converged=torch.tensor(bool(el_conv), device="cpu"),
-        stability=None)
+    eta = max(rel, data_err)
+    est = error_safety * sol.first_order_error(K_in, K, P, Qn, eta) if estimate_error else None
+    return dict(K=K, P=P, K_history=np.stack(Ks), P_history=P_hist, iterations=it, converged=converged,
+                element_converged=el_conv, residual=rel, cond=cond, rank=sol.p + sol.nm, K_error_estimate=est,
+                eta=eta)

@@ -44,7 +44,7 @@ import torch
 from ._checks import (RankConditionError, ShapeError, StabilityError, as_matrix, as_tensor, check_count,
                       check_interval_data, check_weights, required_intervals_message)
 from .data import IntervalData
-from .linalg import _full_index, sym_pairs, sym_to_full, sym_weights, vec
+from .linalg import _full_index, _sym_gather, _sym_weights_cached, sym_to_full, sym_weights, vec
 from .errors import AccuracyWarning, ConditioningError, ConditioningWarning, ParameterError
 from ._checks import broadcast_shapes
 from . import _single
@@ -881,10 +881,6 @@ def _factor(data: IntervalData, R: torch.Tensor, algorithm: str, batch, rank_rto
     return _Factored(data, R, algorithm, batch, rank_rtol)
 
 
-_GATHER: dict = {}
-_SYMW: dict = {}
-
-
 def _nograd(z: torch.Tensor) -> torch.Tensor:
     """``z.detach()``, or ``z`` itself when it does not require grad (one call less)."""
     return z.detach() if z.requires_grad else z
@@ -897,23 +893,6 @@ def _cache_key(K: torch.Tensor, Q: torch.Tensor):
     if K.is_inference() or Q.is_inference():
         return None
     return (K.data_ptr(), K.shape, K.stride(), K._version, Q.data_ptr(), Q.shape, Q.stride(), Q._version)
-
-
-def _sym_weights_cached(n: int, dtype, device) -> torch.Tensor:
-    """:func:`~arrl_torch.linalg.sym_weights` (cached per size, dtype and device; never written to)."""
-    key = (n, dtype, str(device))
-    if key not in _SYMW:
-        _SYMW[key] = sym_weights(n, dtype=dtype, device=device)
-    return _SYMW[key]
-
-
-def _sym_gather(n: int, device, dtype):
-    """Flat indices ``a n + b`` of the symmetric pairs and the weights ``1/2`` (diagonal) or ``1`` (cached)."""
-    key = (n, str(device), dtype)
-    if key not in _GATHER:
-        a, b = sym_pairs(n, device)
-        _GATHER[key] = (a * n + b, torch.where(a == b, 0.5, 1.0).to(dtype))
-    return _GATHER[key]
 
 
 _START: dict = {}
@@ -1263,11 +1242,12 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         raise ParameterError(f"rank_rtol: expected a float in (0, 1), got {rank_rtol!r}")
     if single and fast is not None:
         if _single.usable(Q, R, K0):
-            res = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,
-                                       rank_rtol=rank_rtol, accuracy_tol=accuracy_tol, estimate_error=estimate_error,
-                                       data_err=data_err, q_definite=q_min > 0, check_stability=check_stability)
-            if res is not None:
-                return res
+            out = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,
+                                       rank_rtol=rank_rtol, estimate_error=estimate_error, data_err=data_err,
+                                       q_definite=q_min > 0, stall_tol=STALL_TOL, stall_ratio=STALL_RATIO,
+                                       pd_rtol=PD_RTOL, error_safety=ERROR_SAFETY)
+            if out is not None:
+                return _single_result(out, data, algorithm, accuracy_tol, check_stability)
         # (the general path: with the data checks the fast validation left to the single-problem path)
         Q, R, K0 = _validate(data, Q, R, K0, algorithm)
     n, m = data.n, data.m
@@ -1464,6 +1444,30 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                        iterations=it, converged=converged, residual=rel, rank=rank,
                        required_rank=required, cond=cond, algorithm=algorithm, K_error_estimate=est, ok=ok,
                        element_converged=el_conv, stability=stab)
+
+
+def _single_result(out: dict, data, algorithm: str, accuracy_tol: float, check_stability: bool) -> LearnResult:
+    """The :class:`LearnResult` (and the warnings) of :func:`learn` from the arrays of the single-problem path
+    (:func:`arrl_torch._single.learn_single`): the same flags and messages as the general path's end."""
+    what = f"{_WHAT[algorithm]} (n={data.n}, m={data.m}, L={data.L} intervals)"
+    cond, est, el_conv = out["cond"], out["K_error_estimate"], out["element_converged"]
+    if cond > COND_WARN:
+        warnings.warn(_cond_message(what, cond, ""), ConditioningWarning, stacklevel=3)
+    ok = el_conv
+    if est is not None:
+        if el_conv and not est <= accuracy_tol:
+            warnings.warn(_accuracy_message(what, est, accuracy_tol, out["eta"], cond), AccuracyWarning, stacklevel=3)
+        ok = el_conv and est <= accuracy_tol
+    if not el_conv and not check_stability:
+        warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=3)
+    t = torch.from_numpy                                   # (the single-problem path runs on the CPU only)
+    f64 = dict(dtype=torch.float64, device="cpu")
+    return LearnResult(
+        K=t(out["K"]), P=t(out["P"]), BtP=None, K_history=t(out["K_history"]), P_history=t(out["P_history"]),
+        iterations=out["iterations"], converged=out["converged"], residual=torch.tensor(out["residual"], **f64),
+        rank=out["rank"], required_rank=out["rank"], cond=cond, algorithm=algorithm,
+        K_error_estimate=None if est is None else torch.tensor(est, **f64), ok=torch.tensor(bool(ok), device="cpu"),
+        element_converged=torch.tensor(bool(el_conv), device="cpu"), stability=None)
 
 
 def _error_estimate(data, R, Q, Qd, K, K_in, P, BtP, fd, rel, data_err, algorithm, batch, rank_rtol):

@@ -68,6 +68,27 @@ def sym_to_full(s: torch.Tensor, n: int) -> torch.Tensor:
     return s[..., _full_index(n, s.device)].reshape(*s.shape[:-1], n, n)
 
 
+_GATHER: dict = {}
+_SYMW: dict = {}
+
+
+def _sym_weights_cached(n: int, dtype, device) -> torch.Tensor:
+    """:func:`sym_weights` (cached per size, dtype and device; never written to)."""
+    key = (n, dtype, str(device))
+    if key not in _SYMW:
+        _SYMW[key] = sym_weights(n, dtype=dtype, device=device)
+    return _SYMW[key]
+
+
+def _sym_gather(n: int, device, dtype):
+    """Flat indices ``a n + b`` of the symmetric pairs and the weights ``1/2`` (diagonal) or ``1`` (cached)."""
+    key = (n, str(device), dtype)
+    if key not in _GATHER:
+        a, b = sym_pairs(n, device)
+        _GATHER[key] = (a * n + b, torch.where(a == b, 0.5, 1.0).to(dtype))
+    return _GATHER[key]
+
+
 _FULL: dict = {}
 
 
