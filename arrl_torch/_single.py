@@ -288,11 +288,13 @@ class Single:
         X = Q + K_prev.T @ RK - 2 * RK.T @ K
         w = np.concatenate([P.reshape(-1)[iab], (X + X.T).reshape(-1)[iab] * half,
                             (-2 * K.T @ self.R).reshape(-1)])                       # (d,)
-        # sd_i^2 = sum_j D_ij^2 w_j^2, block by block (D = [dxx * w_p, Ixx, Ixu]), without a temporary of D's size
+        # sd_i^2 = sum_j D_ij^2 w_j^2, block by block (D = [dxx * w_p, Ixx, Ixu]): the squares of each block into one
+        # buffer of the largest block's size and a matrix-vector product (half the time of a three-operand einsum)
         w2, B = w * w, self.blocks
-        sd2 = np.einsum("ij,ij,j->i", B[0], B[0], w2[:p] * self.w_p * self.w_p)
-        sd2 += np.einsum("ij,ij,j->i", B[1], B[1], w2[p:2 * p])
-        sd2 += np.einsum("ij,ij,j->i", B[2], B[2], w2[2 * p:])
+        sq = np.empty(max(b.size for b in B))
+        sd2 = np.multiply(B[0], B[0], out=sq[:B[0].size].reshape(B[0].shape)) @ (w2[:p] * self.w_p * self.w_p)
+        sd2 += np.multiply(B[1], B[1], out=sq[:B[1].size].reshape(B[1].shape)) @ w2[p:2 * p]
+        sd2 += np.multiply(B[2], B[2], out=sq[:B[2].size].reshape(B[2].shape)) @ w2[2 * p:]
         sd = np.sqrt(sd2)                                                               # (L,)
         g = (eta * sd * _noise(sd.shape[0])).reshape(-1, 1)
         g, _, info = lapack.dormqr("L", "T", self.H, self.tau, g, lwork=64)             # Q_D' e
