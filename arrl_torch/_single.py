@@ -37,7 +37,7 @@ def _fields(data, algorithm: str):
 def candidate(data, algorithm: str) -> bool:
     """Whether the data admit :func:`learn_single`: unbatched float64 CPU interval data of Algorithm 1 or the
     reduced ARRL, outside autograd (the weights are checked by :func:`usable` after their validation)."""
-    if algorithm not in CHECKED or not hasattr(data, "batch_shape") or data.batch_shape != ():
+    if not isinstance(algorithm, str) or algorithm not in CHECKED or not hasattr(data, "batch_shape") or data.batch_shape != ():
         return False
     try:
         zs = _fields(data, algorithm)

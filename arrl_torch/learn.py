@@ -1223,23 +1223,29 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     StabilityError
         ``K0`` (or an iterate) does not stabilise the plant, detected from the data.
     """
-    single = SINGLE and _single.candidate(data, algorithm)
+    # (the single-problem path: the error estimate is its first-order one, see _error_estimate)
+    single = SINGLE and _FIRST_ORDER and _single.candidate(data, algorithm)
     fast = _validate_fast(data, Q, R, K0, algorithm, skip=_single.CHECKED[algorithm] if single else ())
     if fast is None:
         Q, R, K0 = _validate(data, Q, R, K0, algorithm)
         q_min = None
     else:
         Q, R, K0, q_min = fast
-    max_iter = check_count(max_iter, "max_iter")
-    grad_steps = check_count(grad_steps, "grad_steps", minimum=0)
-    if not (accuracy_tol > 0):
-        raise ParameterError(f"accuracy_tol: expected a positive float, got {accuracy_tol!r}")
+    try:
+        max_iter = check_count(max_iter, "max_iter")
+        grad_steps = check_count(grad_steps, "grad_steps", minimum=0)
+        if not (accuracy_tol > 0):
+            raise ParameterError(f"accuracy_tol: expected a positive float, got {accuracy_tol!r}")
+        if rank_rtol is None:
+            rank_rtol = RANK_RTOL
+        elif not (0 < rank_rtol < 1):
+            raise ParameterError(f"rank_rtol: expected a float in (0, 1), got {rank_rtol!r}")
+    except ParameterError:
+        if single and fast is not None:
+            _validate(data, Q, R, K0, algorithm)          # (an error in the data is reported first, as always)
+        raise
     data_err = getattr(data, "rel_error", None)
     data_err = DATA_EPS if data_err is None else max(float(data_err), DATA_EPS)
-    if rank_rtol is None:
-        rank_rtol = RANK_RTOL
-    elif not (0 < rank_rtol < 1):
-        raise ParameterError(f"rank_rtol: expected a float in (0, 1), got {rank_rtol!r}")
     if single and fast is not None:
         if _single.usable(Q, R, K0):
             out = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,

@@ -159,6 +159,14 @@ def test_refusals_are_the_general_paths(monkeypatch, spy):
         got = _errors(lambda: learn(data, s["Q"], s["R"], K0, algorithm="alg1"))
         ref = _errors(lambda: _general(monkeypatch, data, s["Q"], s["R"], K0, algorithm="alg1"))
         assert got is not None and got == ref
+    # Non-finite data and a bad parameter: the data error is reported first, on both paths; a bad algorithm
+    # (even an unhashable one) is a ParameterError.
+    for kw in (dict(max_iter=0), dict(rank_rtol=2.0), dict(accuracy_tol=-1.0), dict(grad_steps=-1),
+               dict(algorithm=["alg1"])):
+        kw = {"algorithm": "alg1", **kw}
+        got = _errors(lambda: learn(bad, s["Q"], s["R"], s["K0"], **kw))
+        ref = _errors(lambda: _general(monkeypatch, bad, s["Q"], s["R"], s["K0"], **kw))
+        assert got is not None and got == ref, kw
     assert spy and all(out is None for out in spy)
     A, B = random_unstable_system(4, 2, 3)
     K0 = torch.tensor(control.lqr(A, B, np.eye(4), np.eye(2))[0])
