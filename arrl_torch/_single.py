@@ -61,6 +61,14 @@ def _np(z: torch.Tensor) -> np.ndarray:
     return z.detach().numpy()
 
 
+def _lapack_ok(info: int, routine: str) -> None:
+    """An illegal argument to a LAPACK routine (``info < 0``; these QR routines have no other failure) is a bug
+    of this module: raised, never passed on as a result."""
+    if info != 0:
+        raise RuntimeError(f"arrl_torch._single: LAPACK {routine} returned info={info} (an internal error; please "
+                           "report it)")
+
+
 def _trs(a: np.ndarray, b: np.ndarray, trans: int = 0) -> Optional[np.ndarray]:
     """``a^-1 b`` (``trans``: ``a'^-1 b``) for the upper triangle of ``a`` (LAPACK dtrtrs); ``None`` when ``a``
     has a zero on its diagonal."""
@@ -106,7 +114,7 @@ def cond_estimate(RG: np.ndarray, iters: int = 8) -> float:
         return math.inf
     Rt = RG
     Rt *= 1.0 / scale
-    x = y = _cond_start(q)
+    x = y = _cond_start(q)                 # (the cached start is never written: dgemv and dtrsv return new arrays)
     # BLAS level 2 directly: x <- R'(R x), y <- R^-1 (R^-T y) (LAPACK's dtrtrs would first scan the diagonal)
     gemv, trsv = blas.dgemv, blas.dtrsv
     with np.errstate(over="ignore", invalid="ignore"):
@@ -200,7 +208,8 @@ class Single:
         # Back-substitution: G2 k = 2 R_D[:f, Ixu] vec(K_{k+1}' R), G2[i, (c, d')] = 2 Y[i, d', c]
         self.G2 = 2 * Y[:f].transpose(0, 2, 1).reshape(f, m * n)
         self.RF = np.asfortranarray(H[:f, :f])                                # upper triangle read only
-        q0, t0, _, _ = lapack.dgeqrf(np.asfortranarray(C0))
+        q0, t0, _, info = lapack.dgeqrf(np.asfortranarray(C0))
+        _lapack_ok(info, "dgeqrf")
         self.Q0 = (q0, t0)
         self.T0 = np.zeros((nm + 1, nm + 1), order="F")                       # [[T0, 0], [0, 0]]
         self.T0[:nm, :nm] = np.triu(q0)
@@ -234,6 +243,7 @@ class Single:
         store = e[4]
         if "qr" not in store:
             Ra, V, T, info = lapack.dtpqrt(0, self.nb, self.T0, e[1])
+            _lapack_ok(info, "dtpqrt")
             store["qr"] = (Ra, V, T)
         return store["qr"]
 
@@ -298,11 +308,14 @@ class Single:
         sd = np.sqrt(sd2)                                                               # (L,)
         g = (eta * sd * _noise(sd.shape[0])).reshape(-1, 1)
         g, _, info = lapack.dormqr("L", "T", self.H, self.tau, g, lwork=64)             # Q_D' e
+        _lapack_ok(info, "dormqr")
         # The K-problem's Q' applied to rows f: of Q_D' e: Q0' on its constant rows, then the dtpqrt reflectors.
         top = np.zeros((nm + 1, 1), order="F")
-        top[:nm], _, _ = lapack.dormqr("L", "T", self.Q0[0], self.Q0[1], g[f + p:self.d], lwork=64)
+        top[:nm], _, info = lapack.dormqr("L", "T", self.Q0[0], self.Q0[1], g[f + p:self.d], lwork=64)
+        _lapack_ok(info, "dormqr")
         Ra, V, T = self._qr(e)
-        top, _, _ = lapack.dtpmqrt(0, V, T, top, g[f:f + p], side="L", trans="T")
+        top, _, info = lapack.dtpmqrt(0, V, T, top, g[f:f + p], side="L", trans="T")
+        _lapack_ok(info, "dtpmqrt")
         dk = _trs(Ra[:nm, :nm], top[:nm, 0])
         if dk is None:
             return math.inf
