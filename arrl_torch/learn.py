@@ -992,9 +992,14 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
             as_tensor(K0, "K0", dtype=dtype, device=device)
         if K0.dim() < 2 or K0.shape[-2:] != (m, n):
             return None
-        zs = [getattr(data, f, None) for f in _DATA_CORE if f not in skip] + [Q, R, K0]
-        total = torch.stack([_nograd(z).sum() for z in zs if isinstance(z, torch.Tensor)]).sum()
-        if not math.isfinite(float(total)):
+        zs = [z for z in [getattr(data, f, None) for f in _DATA_CORE if f not in skip] + [Q, R, K0]
+              if isinstance(z, torch.Tensor)]
+        if all(z.device.type == "cpu" for z in zs):
+            # On the CPU, NumPy's sums of the same memory (a microsecond each, against torch's several)
+            total = sum(float(np.sum(_nograd(z).numpy())) for z in zs)
+        else:
+            total = float(torch.stack([_nograd(z).sum() for z in zs]).sum())
+        if not math.isfinite(total):
             return None
         # The n x n and m x m tests in NumPy (a microsecond a call, against torch's several; off a GPU, one copy
         # each, as the one synchronisation they needed anyway).
@@ -1466,14 +1471,14 @@ def _single_result(out: dict, data, algorithm: str, accuracy_tol: float, check_s
         ok = el_conv and est <= accuracy_tol
     if not el_conv and not check_stability:
         warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=3)
-    t = torch.from_numpy                                   # (the single-problem path runs on the CPU only)
-    f64 = dict(dtype=torch.float64, device="cpu")
+    # (the single-problem path runs on the CPU only; from_numpy of 0-d arrays costs half of torch.tensor)
+    t = torch.from_numpy
     return LearnResult(
         K=t(out["K"]), P=t(out["P"]), BtP=None, K_history=t(out["K_history"]), P_history=t(out["P_history"]),
-        iterations=out["iterations"], converged=out["converged"], residual=torch.tensor(out["residual"], **f64),
+        iterations=out["iterations"], converged=out["converged"], residual=t(np.array(out["residual"], np.float64)),
         rank=out["rank"], required_rank=out["rank"], cond=cond, algorithm=algorithm,
-        K_error_estimate=None if est is None else torch.tensor(est, **f64), ok=torch.tensor(bool(ok), device="cpu"),
-        element_converged=torch.tensor(bool(el_conv), device="cpu"), stability=None)
+        K_error_estimate=None if est is None else t(np.array(est, np.float64)), ok=t(np.array(bool(ok))),
+        element_converged=t(np.array(bool(el_conv))), stability=None)
 
 
 def _error_estimate(data, R, Q, Qd, K, K_in, P, BtP, fd, rel, data_err, algorithm, batch, rank_rtol):
