@@ -85,7 +85,6 @@ def product_rule_mask(n: int, m: int, *, device=None) -> torch.Tensor:
     contains ``x_a`` or ``x_b``.
     """
     a, b = sym_pairs(n, device)
-    p = a.shape[0]
     ra = torch.cat([a, torch.arange(n, device=device).repeat_interleave(m)])      # first state index of regressor
     rb = torch.cat([b, torch.full((n * m,), -1, device=device)])                  # second state (-1: an input)
     hit = lambda r: (r.unsqueeze(1) == a.unsqueeze(0)) | (r.unsqueeze(1) == b.unsqueeze(0))

@@ -194,21 +194,30 @@ def _openblas_libraries():
         return []
 
 
-def blas_thread_counts() -> dict:
-    """``{library file name: threads}`` of every OpenBLAS library mapped into this process (for provenance)."""
+def _openblas_entries(names) -> list:
+    """``(library file name, function)``: the first of the entry points ``names`` that each OpenBLAS library
+    mapped into this process has (through ctypes; the argument and result types are the caller's to set)."""
     import ctypes
-    out = {}
+    out = []
     for path in _openblas_libraries():
         try:
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for name in _OPENBLAS_SETTERS:
-            fn = getattr(lib, name.replace("set_num", "get_num"), None)
-            if fn is not None:
-                fn.argtypes, fn.restype = [], ctypes.c_int
-                out[path.rsplit("/", 1)[-1]] = int(fn())
-                break
+        fns = [getattr(lib, name, None) for name in names]
+        fn = next((f for f in fns if f is not None), None)
+        if fn is not None:
+            out.append((path.rsplit("/", 1)[-1], fn))
+    return out
+
+
+def blas_thread_counts() -> dict:
+    """``{library file name: threads}`` of every OpenBLAS library mapped into this process (for provenance)."""
+    import ctypes
+    out = {}
+    for lib, fn in _openblas_entries([name.replace("set_num", "get_num") for name in _OPENBLAS_SETTERS]):
+        fn.argtypes, fn.restype = [], ctypes.c_int
+        out[lib] = int(fn())
     return out
 
 
@@ -219,19 +228,10 @@ def blas_threads(threads: int) -> list:
     ``OPENBLAS_NUM_THREADS``, read when the library loads, still applies)."""
     import ctypes
     done = []
-    for path in _openblas_libraries():
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _OPENBLAS_SETTERS:
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn.argtypes = [ctypes.c_int]
-                fn.restype = None
-                fn(threads)
-                done.append(path.rsplit("/", 1)[-1])
-                break
+    for lib, fn in _openblas_entries(_OPENBLAS_SETTERS):
+        fn.argtypes, fn.restype = [ctypes.c_int], None
+        fn(threads)
+        done.append(lib)
     return done
 
 

@@ -41,8 +41,7 @@ from _common import (Progress, complete_folders, keep_freed_memory, make_parser,
 
 import control  # noqa: E402
 
-from arrl_torch import (ArrlError, SumOfSines, consensus_network, interval_data, learn, paper_camouflage,  # noqa: E402
-                        simulate)
+from arrl_torch import ArrlError, SumOfSines, consensus_network, interval_data, learn, simulate  # noqa: E402
 from arrl_torch.recorded import recorded_data_versions, recorded_k_error  # noqa: E402
 from arrl_torch.signals.camouflage import paper_f  # noqa: E402
 from arrl_torch.systems.random import random_stable_matrices  # noqa: E402
