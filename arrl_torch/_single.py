@@ -344,10 +344,10 @@ def _definite(P: np.ndarray, strict: bool, rtol: float) -> bool:
 
 def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, algorithm: str, tol: float,
                  max_iter: int, rank_rtol: float, estimate_error: bool, data_err: float, q_definite: bool,
-                 stall_tol: float, stall_ratio: float, pd_rtol: float, error_safety: float) -> Optional[dict]:
+                 stopping, pd_rtol: float, error_safety: float) -> Optional[dict]:
     """The numbers of :func:`arrl_torch.learn.learn` for one regular problem (see the module docstring), with
-    its stopping rule (``tol``, ``stall_tol``, ``stall_ratio``), definiteness tolerance and error-estimate safety
-    factor; or ``None``: the general path then solves the problem (and reports what this path does not). Returns
+    its stopping rule (``stopping(delta_k, delta_{k-1}, tol) -> (stop, threshold)``: learn's ``_stopping``),
+    definiteness tolerance and error-estimate safety factor; or ``None``: the general path then solves the problem (and reports what this path does not). Returns
     the arrays ``K``, ``P``, ``K_history``, ``P_history``, and ``iterations``, ``converged``, ``residual``,
     ``cond``, ``rank``, ``K_error_estimate`` (None unless ``estimate_error``) and the data error ``eta``."""
     sol = Single(data, R, algorithm)
@@ -372,10 +372,9 @@ def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, al
         if P_prev is not None:
             num, den = np.linalg.norm(P - P_prev), np.linalg.norm(P)
             delta = float(num / max(den, 1e-300))
-            el_conv = delta < max(tol, stall_tol if delta > stall_ratio * delta_prev else tol)
-            theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
-            if delta < tol or (delta < stall_tol and (delta > stall_ratio * delta_prev
-                                                      or (theta < 1 and theta / (1 - theta) * delta < tol))):
+            stop, threshold = stopping(delta, delta_prev, tol)
+            el_conv = delta < threshold
+            if stop:
                 converged = el_conv = True
                 break
             delta_prev = delta

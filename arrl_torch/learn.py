@@ -61,6 +61,21 @@ PD_CHOL_MIN = 256
 # than STALL_RATIO per iteration (rounding floor of an ill-conditioned Theta_k).
 STALL_TOL = 1e-7
 STALL_RATIO = 0.5
+
+
+def _stopping(delta: float, delta_prev: float, tol: float) -> tuple:
+    """The iteration's stopping rule from ``delta_k`` (the largest relative change of ``P_k``) and ``delta_{k-1}``:
+    ``(stop, threshold)``. Stop when converged (``delta_k < tol``), or stalled at the data's precision floor
+    (``delta_k < STALL_TOL`` and no longer shrinking by ``STALL_RATIO``: Newton's quadratic decrease has stopped,
+    the iterates only wander by the rounding error amplified by cond(Theta)), or when the next change is bounded
+    below ``tol``: with the observed contraction ``theta = delta_k / delta_{k-1}`` the distance to the limit is at
+    most ``theta / (1 - theta) delta_k`` (docs/theory.md, section 5). ``threshold``: the relative change below
+    which one batch element counts as converged (``tol``, or ``STALL_TOL`` once ``delta_k`` has stalled). A NaN
+    ``delta`` makes every comparison false, as for inf."""
+    stalled = delta > STALL_RATIO * delta_prev
+    theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
+    stop = delta < tol or (delta < STALL_TOL and (stalled or (theta < 1 and theta / (1 - theta) * delta < tol)))
+    return stop, max(tol, STALL_TOL if stalled else tol)
 # Singular values below this fraction of the largest count as zero when ranking a data block: a few
 # hundred units of double rounding (an ill-conditioned but regular matrix has cond up to ~1e13).
 RANK_RTOL = 1e-13
@@ -791,11 +806,6 @@ class _Chunked:
                 S = torch.stack(Pc[c][k0 - 2:])
                 dc[c].update(zip(range(k0, len(Pc[c]) + 1), d_el(S[1:], S[:-1]).unbind(0)))
 
-        def stops(delta, delta_prev):
-            theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
-            return delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
-                                                          or (theta < 1 and theta / (1 - theta) * delta < tol)))
-
         def run(c, upto, alone=False):
             sub, q, dprev = self.subs[c], Qs[c], math.inf
             while len(Pc[c]) < upto:
@@ -806,7 +816,7 @@ class _Chunked:
                 if alone and len(Pc[c]) >= 2:
                     d = dc[c][len(Pc[c])] = d_el(P, Pc[c][-2])
                     delta = float(d.max())
-                    if stops(delta, dprev):
+                    if _stopping(delta, dprev, tol)[0]:
                         return
                     dprev = delta
 
@@ -826,8 +836,9 @@ class _Chunked:
                 k += 1
                 d = torch.cat([dc[c][k] for c in range(C)]).reshape(self.batch)
                 delta = float(d.max())
-                el_conv = d < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
-                if stops(delta, delta_prev):
+                stop_now, threshold = _stopping(delta, delta_prev, tol)
+                el_conv = d < threshold
+                if stop_now:
                     stop = k
                     el_conv = torch.ones_like(el_conv)
                     break
@@ -1255,7 +1266,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         if _single.usable(Q, R, K0):
             out = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,
                                        rank_rtol=rank_rtol, estimate_error=estimate_error, data_err=data_err,
-                                       q_definite=q_min > 0, stall_tol=STALL_TOL, stall_ratio=STALL_RATIO,
+                                       q_definite=q_min > 0, stopping=_stopping,
                                        pd_rtol=PD_RTOL, error_safety=ERROR_SAFETY)
             if out is not None:
                 return _single_result(out, data, algorithm, accuracy_tol, check_stability)
@@ -1361,18 +1372,14 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                     # both norms in one reduction, one synchronisation
                     num, den = torch.linalg.vector_norm(torch.stack((P - P_prev, P)), dim=(-2, -1)).tolist()
                     delta = num / max(den, 1e-300)
-                    el_conv = delta < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
+                    stop_now, threshold = _stopping(delta, delta_prev, tol)
+                    el_conv = delta < threshold
                 else:
                     d_el = torch.linalg.matrix_norm(P - P_prev) / torch.linalg.matrix_norm(P).clamp_min(1e-300)
                     delta = float(d_el.max())
-                    el_conv = d_el < max(tol, STALL_TOL if delta > STALL_RATIO * delta_prev else tol)
-                # Converged, or stalled at the data's precision floor (Newton's quadratic decrease has
-                # stopped: the iterates only wander by the rounding error amplified by cond(Theta)), or the
-                # next change is bounded below tol: with the observed contraction theta = delta / delta_prev,
-                # the distance to the limit is at most theta / (1 - theta) delta (docs/theory.md, section 5).
-                theta = delta / delta_prev if 0 < delta_prev < math.inf else math.nan
-                if delta < tol or (delta < STALL_TOL and (delta > STALL_RATIO * delta_prev
-                                                          or (theta < 1 and theta / (1 - theta) * delta < tol))):
+                    stop_now, threshold = _stopping(delta, delta_prev, tol)
+                    el_conv = d_el < threshold
+                if stop_now:
                     converged = True
                     el_conv = True if flat else torch.ones_like(el_conv)
                     break
