@@ -23,6 +23,8 @@ import scipy.linalg.blas as blas
 import scipy.linalg.lapack as lapack
 import torch
 
+from .linalg import _full_index, _sym_gather, _sym_weights_cached
+
 __all__ = ["Single", "learn_single", "candidate", "usable", "CHECKED"]
 
 # The data fields whose finiteness learn_single checks (as the finiteness of the data matrix built from them), per
@@ -136,7 +138,6 @@ def _lower_mask(n: int, db: int) -> np.ndarray:
     the column of the pair ``(a, b)`` (``i <= pos(a, b)``), cached per size."""
     key = (n, db)
     if key not in _MASK:
-        from .linalg import _full_index
         pos = _full_index(n, "cpu").numpy()
         _MASK[key] = (np.arange(db)[None, :] <= pos[:, None]).astype(np.float64)
         if len(_MASK) > 16:
@@ -157,7 +158,6 @@ class Single:
     QR of the whole K-problem."""
 
     def __init__(self, data, R: torch.Tensor, algorithm: str):
-        from .linalg import _full_index, _sym_weights_cached
         n, m = data.n, data.m
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p, self.f, self.nm = n, m, p, p, nm
@@ -290,7 +290,6 @@ class Single:
                           eta: float) -> float:
         """:meth:`arrl_torch.learn._Factored.first_order_error` (the same random draw: torch's generator, seed
         12345)."""
-        from .linalg import _sym_gather
         n, f, nm, p = self.n, self.f, self.nm, self.p
         iab, half = (z.numpy() for z in _sym_gather(n, "cpu", torch.float64))
         e = self.entry(K_prev, Q)
