@@ -1464,6 +1464,22 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
                        element_converged=el_conv, stability=stab)
 
 
+def _flat_ok(what: str, valid: bool, est: Optional[float], eta, cond: float, accuracy_tol: float,
+             check_stability: bool) -> bool:
+    """``ok`` of one unbatched problem (``valid`` and, when ``est`` is given, ``est <= accuracy_tol``), with the
+    batched code's warnings: an estimated error above ``accuracy_tol`` for a valid result, an invalid result when
+    ``check_stability`` is off. Called by the ends of :func:`learn` (the warnings point at learn's caller)."""
+    ok = valid
+    if est is not None:
+        accurate = est <= accuracy_tol
+        if valid and not accurate:
+            warnings.warn(_accuracy_message(what, est, accuracy_tol, float(eta), cond), AccuracyWarning, stacklevel=4)
+        ok = valid and accurate
+    if not valid and not check_stability:
+        warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=4)
+    return ok
+
+
 def _single_result(out: dict, data, algorithm: str, accuracy_tol: float, check_stability: bool) -> LearnResult:
     """The :class:`LearnResult` (and the warnings) of :func:`learn` from the arrays of the single-problem path
     (:func:`arrl_torch._single.learn_single`): the same flags and messages as the general path's end."""
@@ -1471,13 +1487,8 @@ def _single_result(out: dict, data, algorithm: str, accuracy_tol: float, check_s
     cond, est, el_conv = out["cond"], out["K_error_estimate"], out["element_converged"]
     if cond > COND_WARN:
         warnings.warn(_cond_message(what, cond, ""), ConditioningWarning, stacklevel=3)
-    ok = el_conv
-    if est is not None:
-        if el_conv and not est <= accuracy_tol:
-            warnings.warn(_accuracy_message(what, est, accuracy_tol, out["eta"], cond), AccuracyWarning, stacklevel=3)
-        ok = el_conv and est <= accuracy_tol
-    if not el_conv and not check_stability:
-        warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=3)
+    # (the path returns only finite results whose P_k pass the definiteness test: valid is el_conv)
+    ok = _flat_ok(what, el_conv, est, out["eta"], cond, accuracy_tol, check_stability)
     # (the single-problem path runs on the CPU only; from_numpy of 0-d arrays costs half of torch.tensor)
     t = torch.from_numpy
     return LearnResult(
@@ -1519,17 +1530,9 @@ def _finish_flat(data, R, Q, K, P, BtP, K_in, fd, Ks, P_hist, rel, it, converged
         k_sum, rel_v = torch.stack((_nograd(K).sum(), rel)).tolist()
     finite = math.isfinite(rel_v) and (math.isfinite(k_sum) or bool(torch.isfinite(_nograd(K)).all()))
     valid = pd_ok and el_conv and finite
-    ok = valid
-    if est is not None:
-        if not finite:
-            est, est_v = torch.full_like(est, float("inf")), math.inf
-        accurate = est_v <= accuracy_tol
-        if valid and not accurate:
-            warnings.warn(_accuracy_message(what, est_v, accuracy_tol, float(eta), cond), AccuracyWarning,
-                          stacklevel=3)
-        ok = valid and accurate
-    if not valid and not check_stability:
-        warnings.warn(_INVALID_MESSAGE.format(what=what, where=""), AccuracyWarning, stacklevel=3)
+    if est is not None and not finite:
+        est, est_v = torch.full_like(est, float("inf")), math.inf
+    ok = _flat_ok(what, valid, est_v if est is not None else None, eta, cond, accuracy_tol, check_stability)
     device = K.device
     return LearnResult(K=K, P=P, BtP=BtP, K_history=torch.stack(Ks, -3), P_history=P_hist,
                        iterations=it, converged=converged and pd_ok and finite, residual=rel, rank=rank,
