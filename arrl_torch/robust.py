@@ -130,8 +130,9 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
     p = n * (n + 1) // 2
     q = p + n * m
     S1 = traj.x.shape[-2]
+    use_psi = total_input and traj.Ixpsi is not None
     batch = broadcast_shapes(traj.Ixx.shape[:-2], traj.Ixu.shape[:-3], traj.x.shape[:-2],
-                             *(() if traj.Ixpsi is None else (traj.Ixpsi.shape[:-3],)))
+                             *((traj.Ixpsi.shape[:-3],) if use_psi else ()))
     ne = 2 if drift else 1
     if S1 < q + ne:
         raise ShapeError(f"traj: {S1} samples cannot determine {q + ne} coefficients per "
@@ -149,16 +150,15 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
     C[..., 0, :] = 0.0
     C[..., 1:, :p] = traj.Ixx
     Cv = C[..., 1:, p:].unflatten(-1, (n, m))
-    if total_input and traj.Ixpsi is not None:
-        torch.add(traj.Ixu, traj.Ixpsi, out=Cv)
-    else:
-        Cv.copy_(traj.Ixu)
+    Cv.copy_(traj.Ixu)                     # (broadcasting writes: the inputs' batches may be smaller than M's)
+    if use_psi:
+        Cv.add_(traj.Ixpsi)
     C[..., 1:, :].cumsum_(-2)
     X = M[..., :k]
     sc = torch.maximum(X.amax(-2, keepdim=True), X.amin(-2, keepdim=True).neg()).clamp_min(1e-300)  # max |X|
     X.div_(sc)
     for j, (a, b) in enumerate(zip(*(v.tolist() for v in sym_pairs(n, M.device)))):   # z = q(x), by column
-        torch.mul(traj.x[..., a], traj.x[..., b], out=M[..., k + j])
+        M[..., k + j] = traj.x[..., a] * traj.x[..., b]
     Rall = _cholqr2_r(M)
     RX, Rz = Rall[..., :k, :k], Rall[..., :k, k:]
     scale = sc.squeeze(-2)                                                          # (*b, k)

@@ -54,6 +54,24 @@ def test_noise_free_gamma_matches_product_rule(consensus, structure):
     np.testing.assert_allclose(G, G_ref, atol=GAMMA_RTOL * np.abs(G_ref).max())
 
 
+@pytest.mark.parametrize("total_input", [True, False])
+def test_integrals_batched_beyond_the_states_broadcast(consensus, total_input):
+    # Interval integrals with a batch dimension that the state record lacks: every batch element is the
+    # unbatched fit to rounding (the regression matrix is written by broadcasting; writing into its slices with
+    # out= left columns unwritten: errors of order one).
+    import dataclasses
+    _, _, traj, _ = consensus
+    short = dataclasses.replace(traj, x=traj.x[:400], t=traj.t[:400], Ixx=traj.Ixx[:399], Ixu=traj.Ixu[:399],
+                                Ixpsi=traj.Ixpsi[:399])
+    G0 = integral_regression(short, total_input=total_input)
+    ex = lambda z: z.expand(2, *z.shape)
+    batched = dataclasses.replace(short, Ixx=ex(short.Ixx), Ixu=ex(short.Ixu), Ixpsi=ex(short.Ixpsi))
+    G = integral_regression(batched, total_input=total_input)
+    assert G.shape == (2, *G0.shape)
+    for g in G:                                   # (batched products round differently per element: ~1e-12)
+        torch.testing.assert_close(g, G0, rtol=0, atol=1e-10 * float(G0.abs().max()))
+
+
 def test_mask_contains_the_model_structure():
     g = np.random.default_rng(0)
     A, B = g.standard_normal((4, 4)), g.standard_normal((4, 2))
