@@ -62,6 +62,7 @@ import torch
 
 from ._checks import ShapeError, as_tensor, check_count, check_finite, check_scalar, check_square
 from .linalg import sym_quad
+from .signals.grid import on_grid
 from .simulate import Trajectory
 from .errors import ParameterError
 from ._checks import broadcast_shapes
@@ -229,7 +230,7 @@ def measure(traj: Trajectory, *, sigma_rel: float = 0.0, sigma=None, input_sigma
         if camouflage is None:
             raise ParameterError("camouflage: the trajectory carries a camouflage record and the state is noisy; "
                              "pass the camouflage F(t) so the learner's record F(t) y can be formed")
-        F = torch.stack([camouflage(t) for t in traj.t], -3)                  # (S+1, m, n) or (*b, S+1, m, n)
+        F = on_grid(camouflage, traj.t, 2)              # (S+1, m, n) or (*b, S+1, m, n): known families vectorised
     h = traj.dt
     S = traj.Ixx.shape[-2]
     xu = lambda a, b: (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)

@@ -46,7 +46,7 @@ from _noise_report import plots, write_report  # noqa: E402
 from _lqr_ref import lqr_gain  # noqa: E402
 from _report import error_text  # noqa: E402
 
-from arrl_torch import (FunctionCamouflage, LinearSystem, RankConditionError, StabilityError, SumOfSines,  # noqa: E402
+from arrl_torch import (LinearSystem, RankConditionError, StabilityError, SumOfSines,  # noqa: E402
                         consensus_network, interval_data, learn, learn_certainty_equivalent, paper_camouflage,
                         simulate)
 from arrl_torch.noise import head, measure, white_process_noise  # noqa: E402
@@ -191,24 +191,11 @@ def noise_seeds(p: dict, draws) -> list:
             for d in draws]
 
 
-@functools.lru_cache(maxsize=2)
-def _camouflage_on_record(algorithm: str, record_s: float, probe_seed: int):
-    """The paper's camouflage ``F(t)`` for :func:`measure` on the noise-free record's samples: each sample's value
-    computed once (``paper_camouflage(6)(t)``, the same tensor measure() would compute) and looked up by ``t``
-    afterwards; measure() asks for ``F`` at every sample of the record for every set of draws. None for
-    Algorithm 1 (no camouflage)."""
-    if algorithm != "reduced":
-        return None
-    cam = paper_camouflage(6)
-    table = {float(t): cam(t) for t in _clean(algorithm, record_s, probe_seed).t}
-    return FunctionCamouflage(lambda t: table[float(t)], 6, 6)
-
-
 @functools.lru_cache(maxsize=1)             # the tasks of one record run one after the other (record_cost)
 def _measured(algorithm: str, sigma_rel: float, exploration_s: float, record_s: float, probe_seed: int,
               seeds: tuple):
     """The measured record of the draws (``len(seeds)`` of them) and its cumulative-integral regression."""
-    cam = _camouflage_on_record(algorithm, record_s, probe_seed)
+    cam = paper_camouflage(6) if algorithm == "reduced" else None
     meas = measure(_clean(algorithm, record_s, probe_seed), sigma_rel=sigma_rel, seed=list(seeds), camouflage=cam)
     meas = head(meas, int(round(exploration_s / SENSOR_DT)))
     return meas, functools.lru_cache(maxsize=1)(lambda: integral_regression(meas))
