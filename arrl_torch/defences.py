@@ -109,9 +109,9 @@ class ResidualChi2Detector:
         """(runs, T + 1, n), zero at ``k = 0``."""
         sub = self.subtract_watermark if with_watermark is None else with_watermark
         v = rec.u + (rec.w if sub else 0.0)
-        # Written into the result (the differences in place): a run's record is hundreds of MB at a Monte Carlo
-        # batch, and every whole-record temporary is freshly allocated and page-faulted.
-        out = rec.y.new_empty(*rec.y.shape[:1], rec.y.shape[1], rec.y.shape[2])
+        # The differences written into the result (no concatenation copy: a run's record is hundreds of MB at a
+        # Monte Carlo batch, and every whole-record temporary is freshly allocated and page-faulted).
+        out = rec.y.new_empty(rec.y.shape)
         out[:, 0] = 0.0
         torch.sub(rec.y[:, 1:], rec.y[:, :-1] @ self.Ad.T, out=out[:, 1:])
         out[:, 1:].sub_(v @ self.Bd.T)
