@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sla
-import scipy.linalg.lapack as lapack
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -53,8 +52,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from arrl_torch import (LinearSystem, SumOfSines, consensus_network, interval_data, learn,  # noqa: E402
                         paper_camouflage, simulate)
 from _bench import add_threads_argument, bench_provenance, load_check, set_threads  # noqa: E402
-from arrl_torch._single import Single  # noqa: E402
-from arrl_torch.learn import _Factored, _validate  # noqa: E402
+from arrl_torch._single import Single, _trs  # noqa: E402
+from arrl_torch.learn import RANK_RTOL, _Chunked, _factor, _Factored, _validate  # noqa: E402
 from arrl_torch.linalg import sym_to_full, sym_weights, vec  # noqa: E402
 from arrl_torch.systems.random import random_stable_matrices  # noqa: E402
 
@@ -134,14 +133,17 @@ def bench_iterations(sizes, substeps, repeat):
         # the cache (a single call after the re-formed iteration measured about 0.12 ms slower at n = 16).
         # "fact" is what learn runs for one float64 problem on the CPU (arrl_torch._single); "torch" the general
         # solver's iteration (a batch, autograd, float32 or a GPU).
+        # "floor": the K-problem formed and solved alone (_bare_solve_tp), in the same blocks as the others.
         tm = best_of_each({"fact": lambda: sol.step(Kn.copy(), Qn),
                            "torch": lambda: fac.step(K0.clone(), Q),
+                           "floor": lambda: _bare_solve_tp(sol, Kn.copy(), Qn),
                            "ref": lambda: reformed_iteration(data, Q, R, K0)}, 3 * repeat if n <= 16 else repeat,
                           block=ITERATIONS_PER_BLOCK)
-        t_fact, t_torch, t_ref = tm["fact"][0], tm["torch"][0], tm["ref"][0]
+        t_fact, t_torch, t_floor, t_ref = tm["fact"][0], tm["torch"][0], tm["floor"][0], tm["ref"][0]
         row = dict(n=n, m=m, L=data.L, factored_iteration_s=t_fact, torch_iteration_s=t_torch,
-                   reformed_iteration_s=t_ref, factor_once_s=t_setup, per_iteration_speedup=t_ref / t_fact,
-                   per_iteration_speedup_torch=t_ref / t_torch)
+                   kproblem_form_solve_s=t_floor, reformed_iteration_s=t_ref, factor_once_s=t_setup,
+                   per_iteration_speedup=t_ref / t_fact, per_iteration_speedup_torch=t_ref / t_torch,
+                   per_iteration_speedup_floor=t_ref / t_floor)
         print(f"  n={n:3d} m={m:3d} L={data.L:5d}: factored {t_fact * 1e3:8.3f} ms/it (torch solver "
               f"{t_torch * 1e3:.3f}), re-formed {t_ref * 1e3:8.3f} ms/it, speed-up "
               f"{row['per_iteration_speedup']:6.1f}x ({row['per_iteration_speedup_torch']:.1f}x) (factor once "
@@ -212,9 +214,8 @@ def _bare_solve_tp(sol, K, Q):
     """The K-problem of the single-problem solver formed at ``K`` (its changing rows ``[X_k, r_k]``) and solved by one
     triangular-pentagonal QR against the constant rows' factor and a triangular solve: that solver's own form of
     the K-problem solve (no back-substitution for ``P``)."""
-    e = sol.entry(K, Q)
-    Ra = lapack.dtpqrt(0, sol.nb, sol.T0, e[1])[0]
-    return lapack.dtrtrs(Ra[:sol.nm, :sol.nm], Ra[:sol.nm, sol.nm])[0]
+    Ra = sol._qr(sol.entry(K, Q))[0]
+    return _trs(Ra[:sol.nm, :sol.nm], Ra[:sol.nm, sol.nm])
 
 
 def profile_learn(n, m, substeps, repeat):
@@ -285,17 +286,15 @@ def bench_batch(batches, repeat):
     runs them (chunk by chunk for a batch it chunks); ``floor = QR + iterations x solve``. Limits (``limits``):
     the QR's flop count at the machine's GEMM rate (512 x 512 matmul) and at geqrf's measured rate, batch 1
     split into floor and overhead, and the highest throughput ratio each allows."""
-    import importlib
-    L = importlib.import_module("arrl_torch.learn")     # (the package exports the function under the same name)
     sets, parts = {}, {}
     for b in batches:
         data, s = consensus_data(b)
         Qv, Rv, K0 = _validate(data, s["Q"], s["R"], s["K0"], "reduced")
-        fac = L._factor(data, Rv, "reduced", data.batch_shape, L.RANK_RTOL)
-        subs = fac.subs if isinstance(fac, L._Chunked) else [fac]
+        fac = _factor(data, Rv, "reduced", data.batch_shape, RANK_RTOL)
+        subs = fac.subs if isinstance(fac, _Chunked) else [fac]
         # The data matrix D = [dxx w, Ixx, Ixu + Ixpsi] of each chunk (the solver factors it in place and keeps none).
         D = _data_matrix(data)
-        bounds = fac.bounds if isinstance(fac, L._Chunked) else [0, D.shape[0]]
+        bounds = fac.bounds if isinstance(fac, _Chunked) else [0, D.shape[0]]
         Ds = [D[i0:i1].contiguous() for i0, i1 in zip(bounds[:-1], bounds[1:])]
         A_bots = [sf.matrices(K0.expand(*sf.RD.shape[:-2], *K0.shape[-2:]),
                               Qv.expand(*sf.RD.shape[:-2], *Qv.shape[-2:]))[0][..., sf.f:, :] for sf in subs]
@@ -458,7 +457,7 @@ def main(argv=None):
         # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
         # same baselines: the limits of the ratios above.
         floor_over_care_n16=prof["floor_s"] / lc["care_s"], floor_over_qr_n16=prof["floor_s"] / lq[16]["qr_s"],
-        per_iteration_speedup_floor_n16=n16["reformed_iteration_s"] / prof["kproblem_form_solve_s"],
+        per_iteration_speedup_floor_n16=n16["per_iteration_speedup_floor"],
         **{f"batch{b}_over_batch1_throughput_floor": (b / bt[b]["floor_s"]) / bt[1]["systems_per_s"]
            for b in batches if b > 1},
         **{f"learn_over_qr_limit_n{k}": v["learn_over_qr"] for k, v in lq.items()},
