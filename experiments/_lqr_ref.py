@@ -7,7 +7,8 @@ and returns ``numpy.linalg.solve(R, B' X)``; ``control.dlqr`` solves the DARE wi
 :func:`lqr_gain` and :func:`dlqr_gain` compute the same with ``scipy=True`` (bit for bit: checked against
 python-control in tests/test_kundur_experiment.py), sparing a ``--quick`` run the import of python-control
 (1-2 s of CPU). Both are independent of arrl_torch, whose LQR solver (``arrl_torch.lqr``) the studies test
-against them. The full runs call python-control (``scipy=False``).
+against them. The full runs of the paper's studies call python-control (``scipy=False``); the noise study and the
+random-plant study use the SciPy route in every run.
 """
 from __future__ import annotations
 
@@ -28,8 +29,8 @@ def lqr_gain(A, B, Q, R, *, scipy: bool = False) -> np.ndarray:
     if not scipy:
         import control
         return np.asarray(control.lqr(A, B, Q, R)[0])
-    import scipy.linalg
-    X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    import scipy.linalg as sla                # (not "import scipy.linalg": that would rebind the flag's name)
+    X = sla.solve_continuous_are(A, B, Q, R)
     return np.linalg.solve(R, B.T @ X)
 
 
@@ -40,9 +41,9 @@ def dlqr_gain(A, B, Q, R, *, scipy: bool = False) -> np.ndarray:
     if not scipy:
         import control
         return np.asarray(control.dlqr(A, B, Q, R)[0])
-    import scipy.linalg
-    X = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return scipy.linalg.solve(B.T @ X @ B + R, B.T @ X @ A)
+    import scipy.linalg as sla
+    X = sla.solve_discrete_are(A, B, Q, R)
+    return sla.solve(B.T @ X @ B + R, B.T @ X @ A)
 
 
 def reference_name(scipy: bool) -> str:

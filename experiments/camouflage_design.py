@@ -44,6 +44,7 @@ from _camouflage_sweep import METRICS, report as sweep_report, sweep_main  # noq
 from _camouflage_certified import cert_config, certified_checks, frontier, frontier_parts, run_certified  # noqa: E402
 from _common import (Progress, add_sweep_arguments, atomic_path, check, importable, make_parser, prepare_out,  # noqa: E402
                      provenance, run, keep_freed_memory, set_threads, write_json)
+from _lqr_ref import lqr_gain  # noqa: E402
 from _report import write_report  # noqa: E402
 
 from arrl_torch import ScalarCamouflage, paper_camouflage  # noqa: E402
@@ -417,14 +418,9 @@ def linear_ls_numbers(P, cam) -> dict:
 def reference_gain(P, quick: bool) -> tuple[torch.Tensor, str]:
     """The LQR gain of the linearisation from outside the package: control.lqr (full run), or scipy's Riccati
     solver in --quick (importing python-control costs about 2 s of CPU); ``(K, what)``."""
-    A, B, Q, R = (M.detach().cpu().numpy() for M in (P.A, P.B, P.Q, P.R))
-    if quick:
-        import numpy as np
-        import scipy.linalg
-        X = scipy.linalg.solve_continuous_are(A, B, Q, R)
-        return torch.as_tensor(np.linalg.solve(R, B.T @ X), **DT64), "scipy.linalg.solve_continuous_are on the linearisation"
-    import control
-    return torch.as_tensor(control.lqr(A, B, Q, R)[0], **DT64), "control.lqr on the linearisation"
+    K = lqr_gain(P.A, P.B, P.Q, P.R, scipy=quick)
+    what = "scipy.linalg.solve_continuous_are" if quick else "control.lqr"
+    return torch.as_tensor(K, **DT64), f"{what} on the linearisation"
 
 
 def _g(v) -> str:

@@ -70,6 +70,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from _common import keep_freed_memory, pyplot  # noqa: E402
+from _lqr_ref import lqr_gain  # noqa: E402
 from _plots import PNG_OPTIONS, tight_layout  # noqa: E402
 
 from arrl_torch import (ArrlError, FunctionCamouflage, IntervalData, LinearSystem, ShapeError, SumOfSines,  # noqa: E402
@@ -163,11 +164,9 @@ def _iss_gamma(A_e: np.ndarray, B: np.ndarray) -> float:
 
 
 def _reference_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """K* = R^-1 B' X, X the stabilising solution of the CARE with Q = I, R = I (scipy, independent of arrl_torch)."""
-    import scipy.linalg as sla
+    """K* = R^-1 B' X, X the stabilising solution of the CARE with Q = I, R = I (SciPy, independent of arrl_torch)."""
     n, m = B.shape
-    X = sla.solve_continuous_are(A, B, np.eye(n), np.eye(m))
-    return np.linalg.solve(np.eye(m), B.T @ X)
+    return lqr_gain(A, B, np.eye(n), np.eye(m), scipy=True)
 
 
 def _element(data: IntervalData, j: int) -> IntervalData:
