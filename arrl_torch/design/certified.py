@@ -125,14 +125,24 @@ class SecretCamouflage(NormalizedCamouflage):
     def secrets(self) -> torch.Tensor:
         return self.scale * self.C
 
+    def _H(self, t):
+        return 0 if self.time_part is None else self.time_part.raw(t).reshape(self.m, self.n)
+
     def raw(self, t):
         """``C_i + H(t)``, ``(N, m, n)``."""
-        H = 0 if self.time_part is None else self.time_part.raw(t).reshape(self.m, self.n)
-        return self.C + H
+        return self.C + self._H(t)
 
     def raw_grid(self, t_grid):
         """``C_i + H(t)`` on a grid, ``(N, T, m, n)``."""
         return self._raw_grid(t_grid)
+
+    def draw_raw(self, i: int, t):
+        """``C_i + H(t)`` of draw ``i`` alone, ``(m, n)`` (the same values as ``raw(t)[i]``, without the others)."""
+        return self.C[i] + self._H(t)
+
+    def draw_raw_grid(self, i: int, t_grid):
+        """``C_i + H(t)`` of draw ``i`` on a grid, ``(T, m, n)`` (``raw_grid(t_grid)[i]`` without the others)."""
+        return self.C[i].unsqueeze(-3) + self._H_grid(t_grid)
 
     def draw(self, i: int, *, on_grid: bool = False) -> "SecretDraw":
         """Draw ``i`` alone, ``F_i(t) = s (C_i + H(t))`` with the secret's common scale ``s``: a camouflage
@@ -172,10 +182,10 @@ class SecretDraw(Camouflage):
         self.gamma = secret.gamma
 
     def __call__(self, t):
-        return self.secret.scale * self.secret.raw(t)[self.i]
+        return self.secret.scale * self.secret.draw_raw(self.i, t)
 
     def grid_values(self, t_grid: torch.Tensor) -> torch.Tensor:
-        return self.secret.scale * self.secret.raw_grid(t_grid)[self.i]
+        return self.secret.scale * self.secret.draw_raw_grid(self.i, t_grid)
 
 
 class SecretGridDraw(NormalizedCamouflage, SecretDraw):
@@ -184,14 +194,15 @@ class SecretGridDraw(NormalizedCamouflage, SecretDraw):
     (``raw``, ``raw_grid`` and the secret's common scale ``s``), so that the simulator asks for all its stage times
     at once (:func:`arrl_torch.signals.on_grid`)."""
 
+    # (the attributes of a NormalizedCamouflage that signals.on_grid reads for its vectorised path)
     scale = property(lambda self: self.secret.scale)
     exact = property(lambda self: self.secret.exact)
 
     def raw(self, t):
-        return self.secret.raw(t)[self.i]
+        return self.secret.draw_raw(self.i, t)
 
     def raw_grid(self, t_grid):
-        return self.secret.raw_grid(t_grid)[self.i]
+        return self.secret.draw_raw_grid(self.i, t_grid)
 
 
 def constant_part(values: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
