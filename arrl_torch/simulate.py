@@ -982,12 +982,15 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
 
 
 def _kept_buffers(work: dict, like: torch.Tensor) -> Callable:
-    """``buf(name, *shape)``: an uninitialised tensor of ``like``'s dtype and device, kept in ``work`` under
-    ``(name, shape)`` and returned again by later calls (the tiles' storage, allocated once per run)."""
-    def buf(name, *shape):
+    """``buf(name, *shape, init=None)``: an uninitialised tensor of ``like``'s dtype and device, kept in ``work``
+    under ``(name, shape)`` and returned again by later calls (the tiles' storage, allocated once per run);
+    ``init(v)`` runs once, when it is allocated (the parts of it that stay constant from call to call)."""
+    def buf(name, *shape, init=None):
         v = work.get((name, shape))
         if v is None:
             v = work[(name, shape)] = like.new_empty(shape)
+            if init is not None:
+                init(v)
         return v
     return buf
 
@@ -1175,10 +1178,7 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
             Yp[..., 0, :].copy_(xs)
             Yp[..., 1:, :].copy_(y234.view(sub, L, nb, 3, n))
             # left factor [w y, w (, w f y, w f)] per stage
-            Lf = work.get(("Lf", nb, L))
-            if Lf is None:
-                Lf = work[("Lf", nb, L)] = torch.empty(nb, L, sub, 4, C, dtype=dtype, device=device)
-                Lf[..., n].copy_(W4)
+            Lf = buf("Lf", nb, L, sub, 4, C, init=lambda v: v[..., n].copy_(W4))
             torch.mul(Y, W4[:, None], out=Lf[..., :n])
             if kind == "scalar":
                 torch.mul(Lf[..., :n + 1], maps.f_stage[..., None], out=Lf[..., n + 1:])
@@ -1345,19 +1345,14 @@ def _tile_stage_buffer(maps: _BlockMaps, xs, q, u0g, L: int, sub: int, grad: boo
         Y = torch.cat([xs.unsqueeze(2), y234], 2).permute(3, 0, 1, 2, 4)
         Y = torch.cat([Y, torch.ones_like(Y[..., :1])], -1)
         return Y, None if u0s is None else torch.stack(u0s, 3)
-    work = {} if work is None else work
-    Y = work.get(("Y", nb, L))
-    if Y is None:
-        Y = work[("Y", nb, L)] = xs.new_empty(nb, L, sub, 4, n + 1)
-        Y[..., n].fill_(1.0)
+    buf = _kept_buffers({} if work is None else work, xs)
+    Y = buf("Y_ones", nb, L, sub, 4, n + 1, init=lambda v: v[..., n].fill_(1.0))     # [y, 1]
     Ys = Y.permute(1, 2, 3, 0, 4)                                                        # (L, sub, 4, nb, n + 1)
     Ys[:, :, 0, :, :n].copy_(xs)
     Ys[:, :, 1:, :, :n].copy_(y234)
     U = None
     if u0s is not None:
-        U = work.get(("U", nb, L))
-        if U is None:
-            U = work[("U", nb, L)] = xs.new_empty(nb, L, sub, 4, u0g.shape[-1])
+        U = buf("U", nb, L, sub, 4, u0g.shape[-1])
         for i, v in enumerate(u0s):
             U[:, :, :, i].copy_(v)
     return Y, U
