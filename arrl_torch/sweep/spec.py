@@ -15,7 +15,6 @@ earlier run had already finished.
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import math
 import numbers
@@ -51,36 +50,36 @@ def _scalar(v: Any, where: str) -> Any:
                          f"got {type(v).__name__} {v!r:.80}")
 
 
+def _named_scalars(mapping: Mapping, where: str, what: str, rule: Callable[[str, Any], Any]) -> dict:
+    """``{name: rule(name, JSON scalar)}`` of a mapping with string keys (``what`` names them in the error)."""
+    out = {}
+    for k, v in mapping.items():
+        if not isinstance(k, str):
+            raise ParameterError(f"{where}: {what} names must be strings, got {k!r}")
+        out[k] = rule(k, _scalar(v, f"{where}[{k!r}]"))
+    return out
+
+
 def normalize_params(params: Mapping[str, Any]) -> dict:
     """Cell parameters as plain JSON values (tuples become lists); raises :class:`ParameterError` otherwise."""
     if not isinstance(params, Mapping):
         raise ParameterError(f"params: expected a mapping of parameter names to values, got {type(params).__name__}")
-    out = {}
-    for k, v in params.items():
-        if not isinstance(k, str):
-            raise ParameterError(f"params: parameter names must be strings, got {k!r}")
-        v = _scalar(v, f"params[{k!r}]")
+    def finite(k, v):
         if isinstance(v, float) and not math.isfinite(v):
             raise ParameterError(f"params[{k!r}]: expected a finite number, got {v}")
-        out[k] = v
-    return out
+        return v
+    return _named_scalars(params, "params", "parameter", finite)
 
 
 def normalize_result(result: Any, where: str = "result") -> dict:
     """A cell's result as ``{str: JSON scalar}``; non-finite floats become ``None`` (JSON has no NaN)."""
     if not isinstance(result, Mapping):
         raise ParameterError(f"{where}: a cell must return a dict of numbers, got {type(result).__name__}")
-    out = {}
-    for k, v in result.items():
-        if not isinstance(k, str):
-            raise ParameterError(f"{where}: result names must be strings, got {k!r}")
-        v = _scalar(v, f"{where}[{k!r}]")
+    def column(k, v):
         if isinstance(v, list):
             raise ParameterError(f"{where}[{k!r}]: expected a scalar (one table column per number), got a list")
-        if isinstance(v, float) and not math.isfinite(v):
-            v = None
-        out[k] = v
-    return out
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+    return _named_scalars(result, where, "result", column)
 
 
 def canonical_json(obj: Any) -> str:
