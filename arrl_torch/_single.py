@@ -118,31 +118,41 @@ def cond_estimate(RG: np.ndarray, iters: int = 8) -> float:
     Rt *= 1.0 / scale
     x = y = _cond_start(q)                 # (the cached start is never written: dgemv and dtrsv return new arrays)
     # BLAS level 2 directly: x <- R'(R x), y <- R^-1 (R^-T y) (LAPACK's dtrtrs would first scan the diagonal)
-    gemv, trsv = blas.dgemv, blas.dtrsv
+    gemv, trsv, nrm2 = blas.dgemv, blas.dtrsv, blas.dnrm2
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iters):
             x = gemv(1.0, Rt, gemv(1.0, Rt, x), trans=1)
             y = trsv(Rt, trsv(Rt, y, trans=1))
             if i % 3 == 2 or i == iters - 1:
-                y = y / np.linalg.norm(y)
-        x = x / np.linalg.norm(x)
-        cond = float(np.linalg.norm(gemv(1.0, Rt, x)) * np.linalg.norm(trsv(Rt, y, trans=1)))
+                y = y / nrm2(y)
+        x = x / nrm2(x)
+        cond = nrm2(gemv(1.0, Rt, x)) * nrm2(trsv(Rt, y, trans=1))
     return cond if math.isfinite(cond) else math.inf
 
 
-_MASK: dict = {}
+_CONST: dict = {}
 
 
-def _lower_mask(n: int, db: int) -> np.ndarray:
-    """``(n^2, db)`` 0/1: entry ``((a, b), i)`` is 1 when row ``f + i`` of ``R_D`` is on or above its diagonal in
-    the column of the pair ``(a, b)`` (``i <= pos(a, b)``), cached per size."""
-    key = (n, db)
-    if key not in _MASK:
+def _consts(n: int, m: int) -> dict:
+    """The constants of a problem's size as NumPy arrays (cached per ``(n, m)``, never written): ``fi`` ``(n, n)``
+    (the position of entry ``(a, b)`` in the upper-triangle list), ``w_p`` ``(p,)`` (:func:`sym_weights`), ``iab``
+    and ``half`` ``(p,)`` (:func:`arrl_torch.linalg._sym_gather`), ``lower`` ``(n^2, p)`` 0/1 (entry ``((a, b), i)``
+    is 1 when row ``f + i`` of ``R_D`` is on or above its diagonal in the column of the pair ``(a, b)``,
+    ``i <= pos(a, b)``), and ``upper_p``, ``upper_nm`` the 0/1 upper triangles ``(p, p)``, ``(nm, nm)`` (``np.triu``
+    costs several times a product with them)."""
+    key = (n, m)
+    c = _CONST.get(key)
+    if c is None:
+        p, nm = n * (n + 1) // 2, n * m
         pos = _full_index(n, "cpu").numpy()
-        _MASK[key] = (np.arange(db)[None, :] <= pos[:, None]).astype(np.float64)
-        if len(_MASK) > 16:
-            _MASK.pop(next(iter(_MASK)))
-    return _MASK[key]
+        iab, half = (z.numpy() for z in _sym_gather(n, "cpu", torch.float64))
+        c = dict(fi=pos.reshape(n, n), w_p=_sym_weights_cached(n, torch.float64, torch.device("cpu")).numpy(),
+                 iab=iab, half=half, lower=(np.arange(p)[None, :] <= pos[:, None]).astype(np.float64),
+                 upper_p=np.triu(np.ones((p, p))), upper_nm=np.triu(np.ones((nm, nm))))
+        _CONST[key] = c
+        if len(_CONST) > 16:
+            _CONST.pop(next(iter(_CONST)))
+    return c
 
 
 class Single:
@@ -162,32 +172,32 @@ class Single:
         p, nm = n * (n + 1) // 2, n * m
         self.n, self.m, self.p, self.f, self.nm = n, m, p, p, nm
         U = data.Ixu + data.Ixpsi if (algorithm == "reduced" and data.Ixpsi is not None) else data.Ixu
-        w = _sym_weights_cached(n, torch.float64, torch.device("cpu"))
-        blocks = (data.dxx.detach(), data.Ixx.detach(), U.detach().flatten(-2))
-        self.L, self.d = L_, d = blocks[0].shape[0], 2 * p + nm
+        self.c = c = _consts(n, m)
+        self.blocks = B = [z.detach().numpy() for z in (data.dxx, data.Ixx, U.flatten(-2))]
+        self.L, self.d = L_, d = B[0].shape[0], 2 * p + nm
         f = p
         self.ok = L_ >= d
         if not self.ok:
             return
         # D = [dxx * w, Ixx, Ixu] written column-major into the buffer that LAPACK factors in place (no copy of D
-        # in geqrf); its blocks are kept for the error estimate (the scale of each row's error).
+        # in geqrf), by NumPy (its transposing copies took two thirds of torch's time); the blocks are kept for the
+        # error estimate (the scale of each row's error).
         D = torch.empty(d, L_, dtype=torch.float64, device="cpu").mT                  # (L, d), column-major
-        torch.mul(blocks[0], w, out=D[:, :p])
-        D[:, p:2 * p] = blocks[1]
-        D[:, 2 * p:] = blocks[2]
+        Dn = D.numpy()
+        np.multiply(B[0], c["w_p"], out=Dn[:, :p])
+        Dn[:, p:2 * p] = B[1]
+        Dn[:, 2 * p:] = B[2]
         # (the finiteness test of the data fields it is built from, which the fast validation left to this path)
         self.ok = math.isfinite(float(D.sum()))
         if not self.ok:
             return
         tau = torch.empty(d, dtype=torch.float64, device="cpu")
         hh, tau = torch.geqrf(D, out=(D, tau))
-        self.blocks = [z.numpy() for z in blocks]
-        self.w_p = w.numpy()
         self.H, self.tau = hh.numpy(), tau.numpy()                            # (L, d) Fortran order, (d,)
         H = self.H
         self.R = Rn = _np(R)
-        fi = _full_index(n, "cpu").numpy()
-        self.fi = fi.reshape(n, n)
+        self.fi = c["fi"]
+        fi = self.fi.reshape(n * n)
         # W (the P-coefficients of K_k's rows; the torch solver keeps -W) on the top rows :f and on the rows
         # f:f + p of R_D (below them it is zero), as (n^2, rows): whole rows of the transposed blocks gathered,
         # the reflectors below R_D's diagonal zeroed by a 0/1 mask. The products below carry the sign on their
@@ -195,11 +205,11 @@ class Single:
         GT = H[:f + p, f:f + p].T                                             # (p, f + p), rows contiguous
         self.Wt = np.take(GT[:, :f], fi, axis=0)                              # (n^2, f), above the diagonal
         self.Wb = np.take(GT[:, f:], fi, axis=0)                              # (n^2, p)
-        np.multiply(self.Wb, _lower_mask(n, p), out=self.Wb)
+        np.multiply(self.Wb, c["lower"], out=self.Wb)
         self.Wm_t, self.Wm_b = self.Wt.reshape(n, n * f), self.Wb.reshape(n, n * p)
         # -2 (R U_i')[c, d'] for every row i of R_D: Y[(i, d'), c] = (R_D[i, Ixu(d', :)] R')[c]
         Y = (H[:d, f + p:].reshape(d * n, m) @ Rn.T).reshape(d, n, m)        # (rows d, n, m)
-        Y[f + p:] = np.triu(H[f + p:d, f + p:]).reshape(nm, n, m) @ Rn.T     # (R_D's diagonal block: no reflectors)
+        Y[f + p:] = (H[f + p:d, f + p:] * c["upper_nm"]).reshape(nm, n, m) @ Rn.T  # (R_D's diagonal block: no reflectors)
         # As (m, n * rows) with columns (d', i), for rows :f (top) and f:f + p (the changing K-problem rows); and the
         # constant rows f + p:, as the (nm, nm) matrix C0[j, (c, d')].
         self.C_Ut = -2 * Y[:f].transpose(2, 1, 0).reshape(m, n * f)
@@ -207,12 +217,12 @@ class Single:
         C0 = -2 * Y[f + p:].transpose(0, 2, 1).reshape(nm, m * n)
         # Back-substitution: G2 k = 2 R_D[:f, Ixu] vec(K_{k+1}' R), G2[i, (c, d')] = 2 Y[i, d', c]
         self.G2 = 2 * Y[:f].transpose(0, 2, 1).reshape(f, m * n)
-        self.RF = np.asfortranarray(H[:f, :f])                                # upper triangle read only
+        self.RF = np.multiply(H[:f, :f], c["upper_p"], out=np.empty((f, f), order="F"))  # R_D[:f, :f], zero below
         q0, t0, _, info = lapack.dgeqrf(np.asfortranarray(C0))
         _lapack_ok(info, "dgeqrf")
         self.Q0 = (q0, t0)
         self.T0 = np.zeros((nm + 1, nm + 1), order="F")                       # [[T0, 0], [0, 0]]
-        self.T0[:nm, :nm] = np.triu(q0)
+        np.multiply(q0, c["upper_nm"], out=self.T0[:nm, :nm])
         self.C0 = C0
         self.nb = min(16, nm + 1)
         self._entry = None
@@ -271,10 +281,11 @@ class Single:
         e = self.entry(K0, Q)
         Ra = self._qr(e)[0]
         q = p + nm
-        RG = np.zeros((q, q), order="F")
-        RG[:p, :p] = np.triu(self.RF)
+        RG = np.empty((q, q), order="F")
+        RG[:p, :p] = self.RF                                                  # (zero below the diagonal)
+        RG[p:, :p] = 0.0
         RG[:p, p:] = (self.C_Ut + (-2 * e[3]) @ self.Wm_t).reshape(nm, p).T  # A_top (p, nm)
-        RG[p:, p:] = np.triu(Ra[:nm, :nm])
+        RG[p:, p:] = Ra[:nm, :nm]                                             # (dtpqrt keeps T0's zeros below it)
         return cond_estimate(RG)
 
     def residual(self, K: np.ndarray, Q: np.ndarray, K_next: np.ndarray) -> float:
@@ -290,8 +301,8 @@ class Single:
                           eta: float) -> float:
         """:meth:`arrl_torch.learn._Factored.first_order_error` (the same random draw: torch's generator, seed
         12345)."""
-        n, f, nm, p = self.n, self.f, self.nm, self.p
-        iab, half = (z.numpy() for z in _sym_gather(n, "cpu", torch.float64))
+        f, nm, p = self.f, self.nm, self.p
+        iab, half = self.c["iab"], self.c["half"]
         e = self.entry(K_prev, Q)
         RK = e[3]
         X = Q + K_prev.T @ RK - 2 * RK.T @ K
@@ -299,9 +310,9 @@ class Single:
                             (-2 * K.T @ self.R).reshape(-1)])                       # (d,)
         # sd_i^2 = sum_j D_ij^2 w_j^2, block by block (D = [dxx * w_p, Ixx, Ixu]): the squares of each block into one
         # buffer of the largest block's size and a matrix-vector product (half the time of a three-operand einsum)
-        w2, B = w * w, self.blocks
+        w2, B, w_p = w * w, self.blocks, self.c["w_p"]
         sq = np.empty(max(b.size for b in B))
-        sd2 = np.multiply(B[0], B[0], out=sq[:B[0].size].reshape(B[0].shape)) @ (w2[:p] * self.w_p * self.w_p)
+        sd2 = np.multiply(B[0], B[0], out=sq[:B[0].size].reshape(B[0].shape)) @ (w2[:p] * w_p * w_p)
         sd2 += np.multiply(B[1], B[1], out=sq[:B[1].size].reshape(B[1].shape)) @ w2[p:2 * p]
         sd2 += np.multiply(B[2], B[2], out=sq[:B[2].size].reshape(B[2].shape)) @ w2[2 * p:]
         sd = np.sqrt(sd2)                                                               # (L,)
@@ -356,7 +367,7 @@ def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, al
     cond = sol.rank_cond(K, Qn)
     if not (cond * rank_rtol < 1e-3):
         return None                                        # near the rank threshold: the exact test is there
-    Ks, Ps = [K], []
+    Ks, Ps, nrm2 = [K], [], blas.dnrm2
     P_prev, converged, it, delta_prev = None, False, 0, math.inf
     el_conv = False
     K_in = K
@@ -369,8 +380,8 @@ def learn_single(data, Q: torch.Tensor, R: torch.Tensor, K0: torch.Tensor, *, al
         Ks.append(K)
         Ps.append(P)
         if P_prev is not None:
-            num, den = np.linalg.norm(P - P_prev), np.linalg.norm(P)
-            delta = float(num / max(den, 1e-300))
+            num, den = nrm2((P - P_prev).reshape(-1)), nrm2(P.reshape(-1))
+            delta = num / max(den, 1e-300)
             stop, threshold = stopping(delta, delta_prev, tol)
             el_conv = delta < threshold
             if stop:

@@ -40,13 +40,14 @@ from typing import Optional
 
 import numpy as np
 import torch
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from ._checks import (RankConditionError, ShapeError, StabilityError, as_matrix, as_tensor, check_count,
                       check_interval_data, check_weights, required_intervals_message)
 from .data import IntervalData
 from .linalg import _full_index, _sym_gather, _sym_weights_cached, sym_to_full, sym_weights, vec
 from .errors import AccuracyWarning, ConditioningError, ConditioningWarning, ParameterError
-from ._checks import broadcast_shapes
+from ._checks import DEFINITENESS_RTOL, SYMMETRY_RTOL, _DATA_CORE, broadcast_shapes, check_scalar
 from . import _single
 
 __all__ = ["LearnResult", "learn", "model_stability", "learn_alg1", "learn_alg2", "learn_arrl", "learn_unfactored", "ALGORITHMS"]
@@ -981,11 +982,10 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
     """:func:`_validate` for unbatched weights in a few calls: every finiteness test as one sum of sums (a NaN or
     infinite entry makes it non-finite), the symmetry and definiteness tests of ``Q`` and ``R`` (the same
     quantities as :func:`~arrl_torch._checks.check_symmetric` and ``check_definite``) read in one synchronisation.
-    Returns ``(Q, R, K0, smallest eigenvalue of Q)`` when every check passes, ``None`` otherwise (or for batched
+    Returns ``(Q, R, K0, whether Q is positive definite)`` when every check passes, ``None`` otherwise (or for batched
     weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order.
     ``skip``: data fields whose finiteness the caller checks itself (the single-problem path checks the data matrix
     it builds from them)."""
-    from ._checks import DEFINITENESS_RTOL, SYMMETRY_RTOL, _DATA_CORE, check_scalar
     if algorithm not in ALGORITHMS or not isinstance(data, IntervalData):
         return None
     if algorithm == "alg2" and data.Ixpsi is None:
@@ -1015,19 +1015,41 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
         # The n x n and m x m tests in NumPy (a microsecond a call, against torch's several; off a GPU, one copy
         # each, as the one synchronisation they needed anyway).
         Qn, Rn = Q.detach().cpu().numpy(), R.detach().cpu().numpy()
-        eQ, eR = np.linalg.eigvalsh(Qn), np.linalg.eigvalsh(Rn)
         aq, sq = float(np.linalg.norm(Qn - Qn.T)), float(np.linalg.norm(Qn))
         ar, sr = float(np.linalg.norm(Rn - Rn.T)), float(np.linalg.norm(Rn))
-        q_lo, q_hi, r_lo, r_hi = float(eQ[0]), float(eQ[-1]), float(eR[0]), float(eR[-1])
+        if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
+            return None
+        # Definiteness certified by Cholesky factorisations where they suffice (a few microseconds, against an
+        # eigensolver's several times that). A factorisation of A - c I (k x k) that succeeds proves
+        # lambda_min(A) > c - k (k + 1) eps ||A||_F (its backward error bound). So R - c I with
+        # c = 2 DEFINITENESS_RTOL ||R||_F + 4 m^2 eps ||R||_F factors only when lambda_min(R) > DEFINITENESS_RTOL
+        # lambda_max(R); Q - c I with c = 4 n^2 eps ||Q||_F only when lambda_min(Q) exceeds the eigensolver's
+        # error, so that its smallest computed eigenvalue is positive. Otherwise the eigenvalues decide, as before.
+        eps = float(np.finfo(Qn.dtype).eps)
+        cR = (2 * DEFINITENESS_RTOL + 4 * m * m * eps) * sr
+        r_ok = sr > 0 and _cholesky_ok(Rn, cR)
+        if not r_ok:
+            eR = np.linalg.eigvalsh(Rn)
+            r_lo, r_hi = float(eR[0]), float(eR[-1])
+            r_ok = r_lo > DEFINITENESS_RTOL * max(max(abs(r_lo), abs(r_hi)), 1e-300)
+        if not r_ok:
+            return None
+        q_definite = sq > 0 and _cholesky_ok(Qn, 4 * n * n * eps * sq)
+        if not q_definite:
+            eQ = np.linalg.eigvalsh(Qn)
+            q_lo, q_hi = float(eQ[0]), float(eQ[-1])
+            if q_lo < -DEFINITENESS_RTOL * max(max(abs(q_lo), abs(q_hi)), 1e-300) * 1e3:
+                return None
+            q_definite = q_lo > 0
     except (TypeError, ValueError, RuntimeError, ParameterError, np.linalg.LinAlgError):
         return None
-    if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
-        return None
-    tol_q = DEFINITENESS_RTOL * max(max(abs(q_lo), abs(q_hi)), 1e-300)
-    tol_r = DEFINITENESS_RTOL * max(max(abs(r_lo), abs(r_hi)), 1e-300)
-    if q_lo < -tol_q * 1e3 or not (r_lo > tol_r):
-        return None
-    return Q, R, K0, q_lo
+    return Q, R, K0, q_definite
+
+
+def _cholesky_ok(A: np.ndarray, c: float) -> bool:
+    """Whether ``A - c I`` (``A : (k, k)``, symmetric) has a Cholesky factor (LAPACK dpotrf on the upper triangle)."""
+    _, info = _dpotrf(A - c * np.eye(A.shape[-1], dtype=A.dtype), lower=0, clean=0)
+    return info == 0
 
 
 def _indices(mask: torch.Tensor) -> list:
@@ -1244,9 +1266,9 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
     fast = _validate_fast(data, Q, R, K0, algorithm, skip=_single.CHECKED[algorithm] if single else ())
     if fast is None:
         Q, R, K0 = _validate(data, Q, R, K0, algorithm)
-        q_min = None
+        q_definite = None
     else:
-        Q, R, K0, q_min = fast
+        Q, R, K0, q_definite = fast
     try:
         max_iter = check_count(max_iter, "max_iter")
         grad_steps = check_count(grad_steps, "grad_steps", minimum=0)
@@ -1266,7 +1288,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
         if _single.usable(Q, R, K0):
             out = _single.learn_single(data, Q, R, K0, algorithm=algorithm, tol=tol, max_iter=max_iter,
                                        rank_rtol=rank_rtol, estimate_error=estimate_error, data_err=data_err,
-                                       q_definite=q_min > 0, stopping=_stopping,
+                                       q_definite=q_definite, stopping=_stopping,
                                        pd_rtol=PD_RTOL, error_safety=ERROR_SAFETY)
             if out is not None:
                 return _single_result(out, data, algorithm, accuracy_tol, check_stability)
@@ -1340,7 +1362,7 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             f"T, scale the states to comparable size, or pass a smaller rank_rtol")
     if cond > COND_WARN:
         warnings.warn(_cond_message(what, cond, _where(conds > COND_WARN)), ConditioningWarning, stacklevel=2)
-    q_definite = q_min > 0 if q_min is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
+    q_definite = q_definite if q_definite is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(z, torch.Tensor) and z.requires_grad
         for z in (data.dxx, data.Ixx, data.Ixu, data.Ixpsi, Q, R, K0))
