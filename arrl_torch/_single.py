@@ -203,10 +203,13 @@ class Single:
         # the reflectors below R_D's diagonal zeroed by a 0/1 mask. The products below carry the sign on their
         # small factor (exact: the same sums as the torch solver's).
         GT = H[:f + p, f:f + p].T                                             # (p, f + p), rows contiguous
-        self.Wt = np.take(GT[:, :f], fi, axis=0)                              # (n^2, f), above the diagonal
+        # The top rows' W is used in products with a vector, v' W_top = fold(v)' GT[:, :f] (fold: the symmetric
+        # pairs' sums, _fold), so it is kept as that view of H (its n^2 rows would double the working set of the
+        # iterations, which then no longer fits in the core's cache with the rest).
+        self.GTt = GT[:, :f]                                                  # (p, f), above the diagonal
         self.Wb = np.take(GT[:, f:], fi, axis=0)                              # (n^2, p)
         np.multiply(self.Wb, c["lower"], out=self.Wb)
-        self.Wm_t, self.Wm_b = self.Wt.reshape(n, n * f), self.Wb.reshape(n, n * p)
+        self.Wm_b = self.Wb.reshape(n, n * p)
         # -2 (R U_i')[c, d'] for every row i of R_D: Y[(i, d'), c] = (R_D[i, Ixu(d', :)] R')[c]
         Y = (H[:d, f + p:].reshape(d * n, m) @ Rn.T).reshape(d, n, m)        # (rows d, n, m)
         Y[f + p:] = (H[f + p:d, f + p:] * c["upper_nm"]).reshape(nm, n, m) @ Rn.T  # (R_D's diagonal block: no reflectors)
@@ -226,6 +229,13 @@ class Single:
         self.C0 = C0
         self.nb = min(16, nm + 1)
         self._entry = None
+
+    def _fold(self, v: np.ndarray) -> np.ndarray:
+        """``(p,)``: the sums of ``v : (n^2,)`` over the entries ``(a, b)`` and ``(b, a)`` of each symmetric pair
+        (``v[(a, a)]`` on the diagonal), so that ``v' W = fold(v)' W_p`` for the rows ``W[(a, b)] = W_p[pos(a, b)]``."""
+        n = self.n
+        V = v.reshape(n, n)
+        return (V + V.T).reshape(n * n)[self.c["iab"]] * self.c["half"]
 
     def entry(self, K: np.ndarray, Q: np.ndarray):
         """The changing rows of the K-problem at ``K_k = K`` (kept for the last ``K``): ``[X_k, r_k]`` ``(p, nm + 1)``
@@ -268,7 +278,7 @@ class Single:
         Kn = k.reshape(m, n)
         y_x = (Kn.T @ e[3]).reshape(n * n)
         # r_top + 2 W_top' vec(K_{k+1}' R K_k) + G2 k, with r_top = -W_top' vec(Q_k): one product with W_top
-        rhs = (2 * y_x - e[2]) @ self.Wt + self.G2 @ k
+        rhs = self._fold(2 * y_x - e[2]) @ self.GTt + self.G2 @ k
         theta = _trs(self.RF, rhs)
         if theta is None:
             return None
@@ -284,7 +294,8 @@ class Single:
         RG = np.empty((q, q), order="F")
         RG[:p, :p] = self.RF                                                  # (zero below the diagonal)
         RG[p:, :p] = 0.0
-        RG[:p, p:] = (self.C_Ut + (-2 * e[3]) @ self.Wm_t).reshape(nm, p).T  # A_top (p, nm)
+        Wm_t = np.take(self.GTt, self.fi, axis=0).reshape(self.n, self.n * p)  # W_top (n^2, f) as (n, n f)
+        RG[:p, p:] = (self.C_Ut + (-2 * e[3]) @ Wm_t).reshape(nm, p).T        # A_top (p, nm)
         RG[p:, p:] = Ra[:nm, :nm]                                             # (dtpqrt keeps T0's zeros below it)
         return cond_estimate(RG)
 
@@ -295,7 +306,7 @@ class Single:
         k = K_next.reshape(nm)
         r = Xr[:, nm]
         res = math.hypot(np.linalg.norm(Xr[:, :nm] @ k - r), np.linalg.norm(self.C0 @ k))
-        return float(res / max(math.hypot(np.linalg.norm(r), np.linalg.norm(e[2] @ self.Wt)), 1e-300))
+        return float(res / max(math.hypot(np.linalg.norm(r), np.linalg.norm(self._fold(e[2]) @ self.GTt)), 1e-300))
 
     def first_order_error(self, K_prev: np.ndarray, K: np.ndarray, P: np.ndarray, Q: np.ndarray,
                           eta: float) -> float:
