@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import os
@@ -235,10 +236,12 @@ def blas_threads(threads: int) -> list:
     return done
 
 
+@functools.lru_cache(maxsize=None)
 def keep_freed_memory() -> bool:
     """Tell glibc's allocator to keep freed memory for reuse in this process (every study's ``main()`` calls it,
-    as it calls :func:`set_threads`; the package never does: ``mallopt`` is process-wide): every block from the
-    heap, none from fresh ``mmap`` pages, and no trimming of the heap top below 1 GiB.
+    as it calls :func:`set_threads`, and so do the cells that a sweep may run in Ray workers, whose processes run
+    no ``main()``; the package never does: ``mallopt`` is process-wide): every block from the heap, none from fresh
+    ``mmap`` pages, and no trimming of the heap top below 1 GiB. Once per process (the result is kept).
 
     The studies allocate and free trajectories, records and data matrices of tens to hundreds of MB (a Monte
     Carlo batch) again and again. With glibc's defaults each block above the mmap threshold (dynamic, at most

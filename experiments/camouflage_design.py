@@ -573,6 +573,7 @@ def _default_gamma(system: str, quick: bool, eps: float) -> float:
 
 def design_cell(p: dict, seed: int) -> dict:
     """One (system, gamma_scale, draw): all designs, assessed. Returns ``{metric__design: number}``."""
+    keep_freed_memory()                       # (in a Ray worker, its first cell sets it)
     cfg = config(p["quick"], p["system"])
     kw = problem_kw(cfg, p["eps"])
     P = design_problem(p["system"], **kw, gamma=_default_gamma(p["system"], p["quick"], p["eps"]) * p["gamma_scale"])

@@ -77,16 +77,6 @@ N_MC_ROUNDING = 2000  # Monte Carlo draws for the rounding noise floor of CARE r
 N_MC_ROUNDING_QUICK = 200  # ... with --quick
 
 
-# --quick: python-control's SciPy route (experiments/_lqr_ref.py: the same gains bit for bit, without importing
-# python-control); the full run calls python-control. Set by main().
-SCIPY_ROUTE = [False]
-
-
-def lqr_gain(A, B, Q, R):
-    """LQR gain via python-control (the independent reference)."""
-    return _lqr_ref.lqr_gain(A, B, Q, R, scipy=SCIPY_ROUTE[0])
-
-
 def care_p(A, B, Q, R):
     return sla.solve_continuous_are(A, B, Q, R)
 
@@ -167,7 +157,13 @@ def main(argv=None):
     args = ap.parse_args(argv)
     set_threads(args.threads)
     keep_freed_memory()
-    SCIPY_ROUTE[0] = bool(args.quick)
+    # The LQR references: python-control (the independent reference) in the full run; with --quick its SciPy
+    # route (experiments/_lqr_ref.py: the same gains bit for bit, without importing python-control).
+    scipy_route = bool(args.quick)
+
+    def lqr_gain(A, B, Q, R):
+        return _lqr_ref.lqr_gain(A, B, Q, R, scipy=scipy_route)
+
     rng = np.random.default_rng(args.seed)
     out = prepare_out(args.out)
 
@@ -220,12 +216,12 @@ def main(argv=None):
         # zero-order-hold input matrix via the augmented exponential
         M = np.zeros((2 * N, 2 * N)); M[:N, :N] = A * dt; M[:N, N:] = I6 * dt
         EM = sla.expm(M); Ad, Bd = EM[:N, :N], EM[:N, N:]
-        Kd = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER, R_PAPER, scipy=SCIPY_ROUTE[0])
+        Kd = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER, R_PAPER, scipy=scipy_route)
         Pd = sla.solve_discrete_are(Ad, Bd, Q_PAPER, R_PAPER)
         res["forward"].append({"hypothesis": f"discrete LQR of ZOH(A, I, dt={dt}), Q=10I, R=I",
                                "maxdev_K": maxdev(np.asarray(Kd)), "maxdev_P": maxdev(Pd),
                                "note": "per-sample weights, no dt scaling"})
-        Kd2 = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER * dt, R_PAPER * dt, scipy=SCIPY_ROUTE[0])
+        Kd2 = _lqr_ref.dlqr_gain(Ad, Bd, Q_PAPER * dt, R_PAPER * dt, scipy=scipy_route)
         res["forward"].append({"hypothesis": f"discrete LQR of ZOH(A, I, dt={dt}), Q=10I dt, R=I dt",
                                "maxdev_K": maxdev(np.asarray(Kd2)), "maxdev_P": None,
                                "note": "same gain as the row above: K is invariant under joint (Q,R) scaling"})

@@ -206,6 +206,7 @@ def noise_point(params: list, seeds: list) -> list:
 
     Returns one row per draw: ``rel_error``, ``stabilizing``, ``error`` ("" or the library's error class)
     and ``error_text``; ``learn_s`` is volatile (a timing)."""
+    keep_freed_memory()                       # (in a Ray worker, its first cell sets it)
     p = params[0]
     system, st, K_ref, _ = _setting(p["probe_seed"])
     A, B, Q, R = system.A, system.B, st["Q"], st["R"]

@@ -205,6 +205,7 @@ def _learn_one(data, K0, algorithm, A, B, K_star) -> dict:
 
 def cell_batch(params: list, seeds: list) -> list:
     """Cells of one (n, m): simulate every distinct (plant, camouflage) once, batched; learn per cell."""
+    keep_freed_memory()                       # (in a Ray worker, its first cell sets it)
     n, m = params[0]["n"], params[0]["m"]
     if any((p["n"], p["m"]) != (n, m) for p in params):
         raise ShapeError(f"cell_batch: cells of one task must share (n, m), got {[(p['n'], p['m']) for p in params]}")

@@ -133,6 +133,33 @@ def test_definiteness_certificate_agrees_with_eigenvalues():
             assert _single._definite(P, strict, rtol) == expected, (strict, c)
 
 
+def test_fast_validation_certificates_decide_as_the_eigenvalues():
+    """The fast validation's Cholesky certificates of Q and R (with their fallback to the eigenvalues) accept,
+    refuse and report ``Q > 0`` exactly as the eigenvalue tests do, around each threshold."""
+    from arrl_torch._checks import DEFINITENESS_RTOL as rt
+    n, m = 3, 2
+    _, _, data = _random_data(n, m, seed=3)
+    g = np.random.default_rng(11)
+    V, _ = np.linalg.qr(g.standard_normal((n, n)))
+    U, _ = np.linalg.qr(g.standard_normal((m, m)))
+    q_eigs = [(1.0, 2.0, 3.0), (0.0, 1.0, 2.0), (-1e-9, 1.0, 2.0), (-1e-16, 1.0, 2.0), (1e-15, 1.0, 2.0),
+              (1e-14, 1.0, 2.0), (1e-12, 1.0, 1.0)]
+    r_eigs = [(1.0, 2.0), (1e-13, 1.0), (0.9e-12, 1.0), (1.1e-12, 1.0), (1.5e-12, 1.0), (2.5e-12, 1.0),
+              (5e-12, 1.0), (-1.0, 1.0)]
+    for qe in q_eigs:
+        for re in r_eigs:
+            Q = V @ np.diag(qe) @ V.T
+            R = U @ np.diag(re) @ U.T
+            Q, R = 0.5 * (Q + Q.T), 0.5 * (R + R.T)
+            eq, er = np.linalg.eigvalsh(Q), np.linalg.eigvalsh(R)
+            r_ok = er[0] > rt * max(abs(er[0]), abs(er[-1]))
+            q_ok = not (eq[0] < -rt * max(abs(eq[0]), abs(eq[-1])) * 1e3)
+            out = L._validate_fast(data, torch.tensor(Q), torch.tensor(R), None, "alg1")
+            assert (out is not None) == (r_ok and q_ok), (qe, re)
+            if out is not None:
+                assert out[3] == bool(eq[0] > 0), (qe, re)
+
+
 def _errors(fn):
     try:
         fn()
