@@ -305,8 +305,9 @@ class Single:
         Xr, nm = e[1], self.nm
         k = K_next.reshape(nm)
         r = Xr[:, nm]
-        res = math.hypot(np.linalg.norm(Xr[:, :nm] @ k - r), np.linalg.norm(self.C0 @ k))
-        return float(res / max(math.hypot(np.linalg.norm(r), np.linalg.norm(self._fold(e[2]) @ self.GTt)), 1e-300))
+        nrm2 = blas.dnrm2
+        res = math.hypot(nrm2(Xr[:, :nm] @ k - r), nrm2(self.C0 @ k))
+        return res / max(math.hypot(nrm2(r), nrm2(self._fold(e[2]) @ self.GTt)), 1e-300)
 
     def first_order_error(self, K_prev: np.ndarray, K: np.ndarray, P: np.ndarray, Q: np.ndarray,
                           eta: float) -> float:
@@ -340,7 +341,7 @@ class Single:
         dk = _trs(Ra[:nm, :nm], top[:nm, 0])
         if dk is None:
             return math.inf
-        return float(np.linalg.norm(dk) / max(np.linalg.norm(K), 1e-300))
+        return blas.dnrm2(dk) / max(blas.dnrm2(K.reshape(-1)), 1e-300)
 
 
 def _definite(P: np.ndarray, strict: bool, rtol: float) -> bool:

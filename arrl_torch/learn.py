@@ -40,6 +40,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+from scipy.linalg.blas import dnrm2 as _dnrm2
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from ._checks import (RankConditionError, ShapeError, StabilityError, as_matrix, as_tensor, check_count,
@@ -1015,8 +1016,9 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
         # The n x n and m x m tests in NumPy (a microsecond a call, against torch's several; off a GPU, one copy
         # each, as the one synchronisation they needed anyway).
         Qn, Rn = Q.detach().cpu().numpy(), R.detach().cpu().numpy()
-        aq, sq = float(np.linalg.norm(Qn - Qn.T)), float(np.linalg.norm(Qn))
-        ar, sr = float(np.linalg.norm(Rn - Rn.T)), float(np.linalg.norm(Rn))
+        nrm2 = _dnrm2                          # (Frobenius norms; BLAS's is a tenth of np.linalg.norm's cost)
+        aq, sq = nrm2((Qn - Qn.T).reshape(-1)), nrm2(Qn.reshape(-1))
+        ar, sr = nrm2((Rn - Rn.T).reshape(-1)), nrm2(Rn.reshape(-1))
         if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
             return None
         # Definiteness certified by Cholesky factorisations where they suffice (a few microseconds, against an
