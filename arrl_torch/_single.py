@@ -199,9 +199,9 @@ class Single:
         self.fi = c["fi"]
         fi = self.fi.reshape(n * n)
         # W (the P-coefficients of K_k's rows; the torch solver keeps -W) on the top rows :f and on the rows
-        # f:f + p of R_D (below them it is zero), as (n^2, rows): whole rows of the transposed blocks gathered,
-        # the reflectors below R_D's diagonal zeroed by a 0/1 mask. The products below carry the sign on their
-        # small factor (exact: the same sums as the torch solver's).
+        # f:f + p of R_D (below them it is zero). On the rows f:f + p as (n^2, p): whole rows of the transposed block
+        # gathered, the reflectors below R_D's diagonal zeroed by a 0/1 mask; the products with it carry the sign
+        # on their small factor (exact: the same sums as the torch solver's).
         GT = H[:f + p, f:f + p].T                                             # (p, f + p), rows contiguous
         # The top rows' W is used in products with a vector, v' W_top = fold(v)' GT[:, :f] (fold: the symmetric
         # pairs' sums, _fold), so it is kept as that view of H (its n^2 rows would double the working set of the
@@ -277,7 +277,8 @@ class Single:
             return None
         Kn = k.reshape(m, n)
         y_x = (Kn.T @ e[3]).reshape(n * n)
-        # r_top + 2 W_top' vec(K_{k+1}' R K_k) + G2 k, with r_top = -W_top' vec(Q_k): one product with W_top
+        # r_top + 2 W_top' vec(K_{k+1}' R K_k) + G2 k, with r_top = -W_top' vec(Q_k): one fold and one product with
+        # W_top's p x f rows
         rhs = self._fold(2 * y_x - e[2]) @ self.GTt + self.G2 @ k
         theta = _trs(self.RF, rhs)
         if theta is None:

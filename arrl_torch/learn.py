@@ -981,8 +981,9 @@ def _validate(data: IntervalData, Q, R, K0, algorithm):
 
 def _validate_fast(data, Q, R, K0, algorithm, skip=()):
     """:func:`_validate` for unbatched weights in a few calls: every finiteness test as one sum of sums (a NaN or
-    infinite entry makes it non-finite), the symmetry and definiteness tests of ``Q`` and ``R`` (the same
-    quantities as :func:`~arrl_torch._checks.check_symmetric` and ``check_definite``) read in one synchronisation.
+    infinite entry makes it non-finite), the symmetry test of ``Q`` and ``R`` (the quantity of
+    :func:`~arrl_torch._checks.check_symmetric`) and their definiteness (certified by Cholesky factorisations, else
+    the eigenvalue tests of ``check_definite``), in NumPy after one synchronisation.
     Returns ``(Q, R, K0, whether Q is positive definite)`` when every check passes, ``None`` otherwise (or for batched
     weights): :func:`_validate` then runs the checks one by one and raises the error they find, in their order.
     ``skip``: data fields whose finiteness the caller checks itself (the single-problem path checks the data matrix
@@ -1022,11 +1023,13 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
         if aq / max(sq, 1e-300) > SYMMETRY_RTOL or ar / max(sr, 1e-300) > SYMMETRY_RTOL:
             return None
         # Definiteness certified by Cholesky factorisations where they suffice (a few microseconds, against an
-        # eigensolver's several times that). A factorisation of A - c I (k x k) that succeeds proves
-        # lambda_min(A) > c - k (k + 1) eps ||A||_F (its backward error bound). So R - c I with
-        # c = 2 DEFINITENESS_RTOL ||R||_F + 4 m^2 eps ||R||_F factors only when lambda_min(R) > DEFINITENESS_RTOL
-        # lambda_max(R); Q - c I with c = 4 n^2 eps ||Q||_F only when lambda_min(Q) exceeds the eigensolver's
-        # error, so that its smallest computed eigenvalue is positive. Otherwise the eigenvalues decide, as before.
+        # eigensolver's several times that), of the lower triangle, which the eigenvalue tests read too (the two
+        # triangles may differ by the symmetry tolerance, far more than these margins). A factorisation of A - c I
+        # (k x k) that succeeds proves lambda_min(A) > c - k (k + 1) eps ||A||_F (its backward error bound). So
+        # R - c I with c = 2 DEFINITENESS_RTOL ||R||_F + 4 m^2 eps ||R||_F factors only when lambda_min(R) >
+        # DEFINITENESS_RTOL lambda_max(R); Q - c I with c = 4 n^2 eps ||Q||_F only when lambda_min(Q) exceeds the
+        # eigensolver's error (also of order k eps ||Q||_F), so that its smallest computed eigenvalue is positive.
+        # Otherwise the eigenvalues decide, as before.
         eps = float(np.finfo(Qn.dtype).eps)
         cR = (2 * DEFINITENESS_RTOL + 4 * m * m * eps) * sr
         r_ok = sr > 0 and _cholesky_ok(Rn, cR)
@@ -1049,8 +1052,9 @@ def _validate_fast(data, Q, R, K0, algorithm, skip=()):
 
 
 def _cholesky_ok(A: np.ndarray, c: float) -> bool:
-    """Whether ``A - c I`` (``A : (k, k)``, symmetric) has a Cholesky factor (LAPACK dpotrf on the upper triangle)."""
-    _, info = _dpotrf(A - c * np.eye(A.shape[-1], dtype=A.dtype), lower=0, clean=0)
+    """Whether ``A - c I`` (``A : (k, k)``, read in its lower triangle, as ``eigvalsh`` reads it) has a Cholesky factor
+    (LAPACK dpotrf)."""
+    _, info = _dpotrf(A - c * np.eye(A.shape[-1], dtype=A.dtype), lower=1, clean=0)
     return info == 0
 
 

@@ -1,6 +1,7 @@
 """One float64 problem on the CPU (arrl_torch._single): against control.lqr, the paper's re-formed iteration and
 numpy's eigenvalues; and against the general (torch) path on the same data, including every refusal."""
 import importlib
+import math
 import warnings
 
 import control
@@ -158,6 +159,31 @@ def test_fast_validation_certificates_decide_as_the_eigenvalues():
             assert (out is not None) == (r_ok and q_ok), (qe, re)
             if out is not None:
                 assert out[3] == bool(eq[0] > 0), (qe, re)
+    # Symmetric only to the symmetry tolerance (1e-10): the eigenvalue tests read the lower triangle, and so must
+    # the certificates (the upper triangle of this R is positive definite, its lower one is not).
+    c, s_ = math.cos(math.pi / 4), math.sin(math.pi / 4)
+    U2 = np.array([[c, -s_], [s_, c]])
+    for shift in (6e-11, -6e-11):
+        R = U2 @ np.diag([1.0, 4e-11]) @ U2.T
+        R[1, 0] += shift
+        er = np.linalg.eigvalsh(R)
+        r_ok = er[0] > rt * max(abs(er[0]), abs(er[-1]))
+        out = L._validate_fast(data, torch.eye(n, dtype=torch.float64), torch.tensor(R), None, "alg1")
+        assert (out is not None) == r_ok, shift
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                L._validate(data, torch.eye(n, dtype=torch.float64), torch.tensor(R), None, "alg1")
+                general_ok = True
+            except Exception:
+                general_ok = False
+        assert general_ok == r_ok, shift
+        Q = V @ np.diag([1.0, 2.0, 4e-11]) @ V.T
+        Q[2, 0] += shift
+        eq = np.linalg.eigvalsh(Q)
+        out = L._validate_fast(data, torch.tensor(Q), torch.eye(m, dtype=torch.float64), None, "alg1")
+        if out is not None:
+            assert out[3] == bool(eq[0] > 0), shift
 
 
 def _errors(fn):
