@@ -231,7 +231,7 @@ class Single:
         self._entry = None
 
     def _fold(self, v: np.ndarray) -> np.ndarray:
-        """``(p,)``: the sums of ``v : (n^2,)`` over the entries ``(a, b)`` and ``(b, a)`` of each symmetric pair
+        """``(p,)``: the sums of ``v : (n^2,)`` (or ``(n, n)``) over the entries ``(a, b)`` and ``(b, a)`` of each symmetric pair
         (``v[(a, a)]`` on the diagonal), so that ``v' W = fold(v)' W_p`` for the rows ``W[(a, b)] = W_p[pos(a, b)]``."""
         n = self.n
         V = v.reshape(n, n)
@@ -315,11 +315,10 @@ class Single:
         """:meth:`arrl_torch.learn._Factored.first_order_error` (the same random draw: torch's generator, seed
         12345)."""
         f, nm, p = self.f, self.nm, self.p
-        iab, half = self.c["iab"], self.c["half"]
         e = self.entry(K_prev, Q)
         RK = e[3]
         X = Q + K_prev.T @ RK - 2 * RK.T @ K
-        w = np.concatenate([P.reshape(-1)[iab], (X + X.T).reshape(-1)[iab] * half,
+        w = np.concatenate([P.reshape(-1)[self.c["iab"]], self._fold(X),
                             (-2 * K.T @ self.R).reshape(-1)])                       # (d,)
         # sd_i^2 = sum_j D_ij^2 w_j^2, block by block (D = [dxx * w_p, Ixx, Ixu]): the squares of each block into one
         # buffer of the largest block's size and a matrix-vector product (half the time of a three-operand einsum)

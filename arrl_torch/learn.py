@@ -1368,7 +1368,8 @@ def learn(data: IntervalData, Q, R, K0=None, *, algorithm: str = "reduced", tol:
             f"T, scale the states to comparable size, or pass a smaller rank_rtol")
     if cond > COND_WARN:
         warnings.warn(_cond_message(what, cond, _where(conds > COND_WARN)), ConditioningWarning, stacklevel=2)
-    q_definite = q_definite if q_definite is not None else bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
+    if q_definite is None:
+        q_definite = bool((torch.linalg.eigvalsh(Q.detach())[..., 0] > 0).all())
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(z, torch.Tensor) and z.requires_grad
         for z in (data.dxx, data.Ixx, data.Ixu, data.Ixpsi, Q, R, K0))
