@@ -9,9 +9,13 @@ Writes ``DIR/results.json``. Every ratio is measured in this process, side by si
 interleaved: subject and baseline (and, in the profile, every part) are called in turn, A, B, A, B, ..., and
 each keeps its best time, so that a drift of the machine's speed over the run (up to 2x over minutes on a
 shared machine) slows both sides alike and cancels in the ratio; the n <= 16 cases take the best of 3 x the
-repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best. Single-threaded (the
-default) these comparisons are timed in the process's CPU time, so that a call descheduled midway on a loaded
-machine (the longer side more often) does not bias the ratio; with ``--threads`` > 1, in wall time.
+repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best. Learning over the data QR
+at n = 16 runs those rounds in 8 windows a second apart (3 with ``--quick``), each side keeping its best over all
+of them, and keeps every window's ratio and GEMM rate: the host's speed changes from second to second. The batch
+rows also time the data QR by every reachable LAPACK route (``batch_qr_routes``) and say what the fastest allows.
+Single-threaded (the default) these comparisons are timed in the process's CPU time, so that a call descheduled
+midway on a loaded machine (the longer side more often) does not bias the ratio; with ``--threads`` > 1, in wall
+time.
 The per-iteration comparison calls each side 7 times in a row per round (the iterations of one learn at
 n = 16) and keeps the best mean: an iteration of a solve follows the previous iteration, with the solver's
 constants still in the cache, not the other side's work.
@@ -167,31 +171,50 @@ def bench_learn_vs_care(substeps, repeat):
     return dict(learn_s=t_learn, care_s=t_care, iterations=res.iterations, learn_over_care=t_learn / t_care)
 
 
-def bench_learn_vs_qr(sizes, substeps, repeat):
+def bench_learn_vs_qr(sizes, substeps, repeat, windows=8, pause=1.0):
     """Learning time over the time of the single QR of the same data matrix ``D = [dxx, Ixx, Ixu]`` (the
-    limit of a factored solver), with the QR's flop count at the measured GEMM rate."""
+    limit of a factored solver), with the QR's flop count at the measured GEMM rate.
+
+    For n <= 16 the interleaved rounds run in ``windows`` windows ``pause`` seconds apart, each with its own GEMM
+    timing, and each side keeps its best over all of them. On this shared machine the host's speed changes from
+    one second to the next with no load inside the VM (a 512 x 512 GEMM at 28 to 41 GFLOP/s in windows 5 s apart,
+    with no steal time counted), and both the QR and the learn slow down, the learn more: a single window's ratio
+    then says which second it ran in. Every window's ratio and GEMM rate is kept (``windows``)."""
     X = torch.randn(512, 512, dtype=T)
     t_gemm, _ = best_of(lambda: X @ X, repeat)
-    gemm = 2 * 512 ** 3 / t_gemm
     out = {}
     for n, m in sizes:
         A, B, data = make_data(n, m, seed=n, substeps=substeps)
         Q, R = torch.eye(n, dtype=T), torch.eye(m, dtype=T)
         D = torch.cat([data.dxx, data.Ixx, data.Ixu.flatten(-2)], -1)
         r = 3 * repeat if n <= 16 else max(1, repeat // 5)
-        # Interleaved (QR, learn, QR, ...): the machine's drift cancels in the ratio.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            tm = best_of_each({"qr": lambda: torch.linalg.qr(D, mode="r"),
-                               "learn": lambda: learn(data, Q, R, algorithm="alg1")}, r)
-        t_qr, t_learn = tm["qr"][0], tm["learn"][0]
+        rows = []
+        for w in range(windows if n <= 16 else 1):
+            if w:
+                time.sleep(pause)
+            # Interleaved (QR, learn, QR, ...): the machine's drift cancels in the ratio.
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                tm = best_of_each({"qr": lambda: torch.linalg.qr(D, mode="r"),
+                                   "learn": lambda: learn(data, Q, R, algorithm="alg1")}, r)
+            tg, _ = best_of(lambda: X @ X, 3)
+            t_gemm = min(t_gemm, tg)
+            rows.append(dict(qr_s=tm["qr"][0], learn_s=tm["learn"][0], learn_over_qr=tm["learn"][0] / tm["qr"][0],
+                             gemm_flops_per_s=2 * 512 ** 3 / tg))
+        gemm = 2 * 512 ** 3 / t_gemm
+        t_qr, t_learn = min(w["qr_s"] for w in rows), min(w["learn_s"] for w in rows)
         Lr, d = D.shape
         flops = 2 * Lr * d * d - 2 * d ** 3 / 3
+        ratios = [w["learn_over_qr"] for w in rows]
         out[n] = dict(n=n, m=m, L=Lr, d=d, qr_s=t_qr, learn_s=t_learn, learn_over_qr=t_learn / t_qr,
-                      qr_flops=flops, gemm_flops_per_s=gemm, qr_flop_limit_s=flops / gemm)
+                      qr_flops=flops, gemm_flops_per_s=gemm, qr_flop_limit_s=flops / gemm, windows=rows,
+                      window_ratio_min=min(ratios), window_ratio_max=max(ratios))
+        spread = (f"; windows {min(ratios):.2f}-{max(ratios):.2f} at "
+                  f"{min(w['gemm_flops_per_s'] for w in rows) / 1e9:.0f}-"
+                  f"{max(w['gemm_flops_per_s'] for w in rows) / 1e9:.0f} GFLOP/s") if len(rows) > 1 else ""
         print(f"  n={n} m={m}: learn {t_learn * 1e3:.1f} ms, one QR of D ({Lr} x {d}) {t_qr * 1e3:.1f} ms "
-              f"(flop limit {flops / gemm * 1e3:.1f} ms at {gemm / 1e9:.1f} GFLOP/s): ratio {t_learn / t_qr:.2f}",
-              flush=True)
+              f"(flop limit {flops / gemm * 1e3:.1f} ms at {gemm / 1e9:.1f} GFLOP/s): ratio {t_learn / t_qr:.2f}"
+              + spread, flush=True)
     return out
 
 
@@ -371,6 +394,38 @@ def bench_batch(batches, repeat):
     return out
 
 
+def bench_qr_routes(batch, repeat):
+    """The data QR of a batch of consensus-size explorations by every route to LAPACK that is reachable here,
+    interleaved round by round (best per system): torch's batched ``geqrf`` on the column-major copy (what the
+    solver runs), SciPy's ``dgeqrf`` and ``dgeqrt`` (block sizes 8 and 16) one matrix a call, NumPy's stacked
+    ``qr(mode="r")``. Also whether a QR from the Gram matrix (Cholesky QR, which would run at the GEMM rate)
+    is possible at all: the count of data matrices whose Gram matrix ``D'D`` fails a Cholesky factorisation,
+    and the range of ``cond(D)``."""
+    import scipy.linalg.lapack as la
+    data, _ = consensus_data(batch)
+    D = _data_matrix(data)                                                          # (b, 200, 78)
+    Dc = D.mT.contiguous().mT
+    Dn = [np.asfortranarray(x) for x in D.numpy()]
+    routes = {"torch_geqrf": lambda: torch.geqrf(Dc.clone()),
+              "scipy_dgeqrf": lambda: [la.dgeqrf(x) for x in Dn],
+              "scipy_dgeqrt_nb8": lambda: [la.dgeqrt(8, x) for x in Dn],
+              "scipy_dgeqrt_nb16": lambda: [la.dgeqrt(16, x) for x in Dn],
+              "numpy_qr_r": lambda: np.linalg.qr(D.numpy(), mode="r")}
+    tm = best_of_each(routes, max(5, repeat))
+    per = {k: v[0] / batch for k, v in tm.items()}
+    gram_fail = int((torch.linalg.cholesky_ex(D.mT @ D).info != 0).sum())
+    sv = torch.linalg.svdvals(D)
+    cond = sv[..., 0] / sv[..., -1]
+    best = min(per, key=per.get)
+    print(f"  data QR of {batch} matrices {tuple(D.shape[-2:])}, per matrix: "
+          + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in per.items())
+          + f"; Gram-matrix Cholesky fails for {gram_fail} of {batch} (cond(D) {float(cond.min()):.1e} to "
+          f"{float(cond.max()):.1e})", flush=True)
+    return dict(batch=batch, rows=int(D.shape[-2]), cols=int(D.shape[-1]), per_matrix_s=per, best_route=best,
+                best_per_matrix_s=per[best], gram_cholesky_failures=gram_fail,
+                cond_min=float(cond.min()), cond_max=float(cond.max()))
+
+
 def _vm_kb(field):
     # /proc/self/status VmHWM is the peak RSS of this process image (ru_maxrss survives exec and would
     # report the parent's peak).
@@ -434,12 +489,17 @@ def main(argv=None):
     print("learning from data vs scipy.linalg.solve_continuous_are:", flush=True)
     lc = bench_learn_vs_care(substeps, repeat)
     print("learning over the single QR of the data matrix:", flush=True)
-    lq = bench_learn_vs_qr([(16, 4), (40, 10)], substeps, repeat)
+    lq = bench_learn_vs_qr([(16, 4), (40, 10)], substeps, repeat, windows=3 if args.quick else 8)
     print("where one learn's time goes (n=16, m=4, Algorithm 1):", flush=True)
     prof = profile_learn(16, 4, substeps, repeat)
     print("batched throughput (consensus-size problems, reduced ARRL):", flush=True)
     batches = [1, 64, 1024]
     bt = bench_batch(batches, repeat)
+    qr_routes = bench_qr_routes(64, repeat)
+    # The highest throughput ratio any reachable QR allows, if every other part of a batched learn were free.
+    qr_routes["ratio_limit_best_qr"] = bt["limits"]["batch1_wall_s"] / qr_routes["best_per_matrix_s"]
+    print(f"  highest ratio over batch 1 with the fastest of these QRs and nothing else: "
+          f"{qr_routes['ratio_limit_best_qr']:.1f}", flush=True)
     print("simulation:", flush=True)
     sim = bench_simulation([1, 64] if args.quick else [1, 1024], 10, args.threads)
     n16 = next(r for r in it_rows if r["n"] == 16)
@@ -463,6 +523,7 @@ def main(argv=None):
         **{f"learn_over_qr_limit_n{k}": v["learn_over_qr"] for k, v in lq.items()},
         learn_vs_qr={str(k): v for k, v in lq.items()},
         iterations=it_rows, learn_vs_care=lc, batch_throughput={str(k): v for k, v in bt.items()},
+        batch_qr_routes=qr_routes, batch_ratio_limit_best_qr=qr_routes["ratio_limit_best_qr"],
         simulation={str(k): v for k, v in sim.items()},
     )
     (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -471,7 +532,8 @@ def main(argv=None):
                                               "batch1024_over_batch1_throughput", "batch1024_over_batch1_throughput_cpu",
                                               "per_iteration_speedup_floor_n16",
                                               "floor_over_care_n16",
-                                              "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor")
+                                              "floor_over_qr_n16", "batch1024_over_batch1_throughput_floor",
+                                              "batch_ratio_limit_best_qr")
                       + tuple(f"learn_over_qr_limit_n{k}" for k in lq)}, indent=2))
     return results
 
