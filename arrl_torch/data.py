@@ -160,6 +160,10 @@ def interval_data(traj: Trajectory, *, samples_per_interval: int = 1, skip: int 
         if z is None:
             return None
         z = z[(Ellipsis, slice(skip, stop)) + (slice(None),) * core]
+        if k == 1:
+            # One sample per interval: the rows are the samples' integrals themselves (a view; summing over the
+            # one-sample groups would copy every block, about a tenth of a batch's simulation time).
+            return z
         return z.reshape(*z.shape[:-1 - core], L, k, *z.shape[-core:]).sum(-1 - core)
 
     ends = x[..., skip:stop + 1:k, :]

@@ -959,8 +959,10 @@ def _simulate_tiled(system, x0, K, probe, camouflage, process_noise, t0: float, 
             else:
                 ints = _tile_integrals(maps, Y, U, K, W4, n, m)
             for key, v in zip(("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"), ints):
-                if v is not None:
-                    out.put(key, b0, s0, v[..., a_idx, b_idx] if key == "Ixx" else v, S)
+                if key == "Ixx":
+                    out.put_upper(key, b0, s0, v, S, a_idx, b_idx)
+                elif v is not None:
+                    out.put(key, b0, s0, v, S)
         out.put("X", b0, S, xb.unsqueeze(1), S + 1)
         if sines is not None:
             out.put("U0", b0, S, sines.values(t0 + S * dt, 1).transpose(1, 2), S + 1)
@@ -1185,7 +1187,7 @@ def _run_tiles_fast(B, K, x, noise, probe_params, u0_all, blocks, t0: float, dt:
             Lt = Lf.view(P, 4 * sub, C).transpose(1, 2)
             Gm = torch.bmm(Lt, Y.view(P, 4 * sub, n), out=buf("G", P, C, n)).view(nb, L, C, n)
             YY, Ix = Gm[..., :n, :], Gm[..., n, :]
-            out.put("Ixx", b0, s0, YY[..., a_idx, b_idx], S)
+            out.put_upper("Ixx", b0, s0, YY, S, a_idx, b_idx)
             out.put("Ix", b0, s0, Ix, S)
             if kind == "scalar":
                 Yf, Ifx = Gm[..., n + 1:2 * n + 1, :], Gm[..., 2 * n + 1, :]
@@ -1231,6 +1233,23 @@ class _TileOutputs:
         if o is None:
             o = self.out[key] = v.new_empty(self.Bt, total, *v.shape[2:])
         o[b0:b0 + v.shape[0], s0:s0 + v.shape[1]].copy_(v)
+
+    def put_upper(self, key: str, b0: int, s0: int, M: torch.Tensor, total: int, a_idx, b_idx) -> None:
+        """:meth:`put` of the upper triangle ``M[..., a_idx, b_idx]`` of ``M : (nb, L, n, n)`` (row-major). Without
+        autograd and for ``n <= 32`` its rows are copied into the output one by one: the same values, without the
+        index gather (which copies element by element, about as long as the tile's products at n = 6)."""
+        n = M.shape[-1]
+        if self.grad or n > 32:
+            self.put(key, b0, s0, M[..., a_idx, b_idx], total)
+            return
+        o = self.out.get(key)
+        if o is None:
+            o = self.out[key] = M.new_empty(self.Bt, total, n * (n + 1) // 2)
+        dst = o[b0:b0 + M.shape[0], s0:s0 + M.shape[1]]
+        i = 0
+        for a in range(n):
+            dst[..., i:i + n - a].copy_(M[..., a, a:])
+            i += n - a
 
     def join(self, key: str):
         if not self.grad:

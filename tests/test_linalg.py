@@ -156,6 +156,20 @@ def test_symmetric_reduction_identity():
     torch.testing.assert_close(sym_to_full(full_to_sym(P), n), P)
 
 
+@pytest.mark.parametrize("n", [1, 6, 32, 33])
+def test_sym_quad_is_the_upper_triangle_of_the_outer_product(n):
+    """Both ways sym_quad forms the products (by slices up to n = 32, by index beyond) give the row-major upper
+    triangle of x x' exactly, batched and strided, with and without autograd; its gradient passes gradcheck."""
+    g = torch.Generator().manual_seed(n)
+    x = torch.randn(3, 5, 2 * n, generator=g, dtype=T)[..., ::2]          # strided last dim
+    iu = np.triu_indices(n)
+    ref = (x.unsqueeze(-1) * x.unsqueeze(-2))[..., iu[0], iu[1]]
+    assert torch.equal(sym_quad(x), ref)
+    xg = x[0, :2].clone().requires_grad_()
+    assert torch.equal(sym_quad(xg).detach(), ref[0, :2])
+    assert torch.autograd.gradcheck(sym_quad, (xg,))
+
+
 def test_lqr_bad_input():
     A, B = random_stable_system(3, 1, 0)
     A, B = torch.tensor(A), torch.tensor(B)

@@ -107,6 +107,27 @@ def test_integrals_of_constant_state_are_exact():
     torch.testing.assert_close(tr.Ixx, 0.1 * sym_quad(x0).expand(3, 3), rtol=1e-14, atol=0)
 
 
+@pytest.mark.parametrize("k, skip", [(1, 0), (1, 3), (2, 1), (5, 0)])
+def test_interval_rows_are_sums_of_sample_integrals(k, skip):
+    """interval_data: row l covers samples skip + l k ... skip + (l + 1) k - 1, so its integrals are the sums of
+    theirs and its end-point terms are the differences of x_a x_b and x at its two ends (by hand, in a loop)."""
+    from arrl_torch import interval_data
+    A, B, probe, cam, x0 = _setup()
+    tr = simulate(LinearSystem(torch.tensor(A), torch.tensor(B)), x0, dt=0.05, n_samples=23, substeps=2,
+                  probe=probe, camouflage=cam)
+    d = interval_data(tr, samples_per_interval=k, skip=skip)
+    L = (23 - skip) // k
+    assert d.L == L
+    for l in range(L):
+        s0, s1 = skip + l * k, skip + (l + 1) * k
+        for name in ("Ixx", "Ixu", "Ixpsi", "Ix", "Iu", "Ipsi"):
+            blk = getattr(tr, name)[s0:s1]
+            torch.testing.assert_close(getattr(d, name)[l], blk.sum(0), rtol=1e-15, atol=0)
+        xa, xb = tr.x[s0], tr.x[s1]
+        assert torch.equal(d.dx[l], xb - xa)
+        assert torch.equal(d.dxx[l], sym_quad(xb) - sym_quad(xa))
+
+
 def test_iss_violation_names_time_and_norm():
     A, B, probe, _, x0 = _setup()
     cam = ScalarCamouflage(lambda t: 0.3 * (torch.sin(t) + torch.cos(t) + 0.02), torch.eye(2, 3, dtype=T))
