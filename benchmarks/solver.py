@@ -516,7 +516,9 @@ def main(argv=None):
         batch_largest=max(batches), learn_profile_n16=prof,
         # What a factored learner cannot go below (data QR + iterations x the bare K-problem solve), against the
         # same baselines: the limits of the ratios above.
-        floor_over_care_n16=prof["floor_s"] / lc["care_s"], floor_over_qr_n16=prof["floor_s"] / lq[16]["qr_s"],
+        # (floor over the profile's own data QR, timed in the same rounds: the sections run seconds apart, and the
+        # host's speed moves between them)
+        floor_over_care_n16=prof["floor_s"] / lc["care_s"], floor_over_qr_n16=prof["floor_s"] / prof["data_qr_s"],
         per_iteration_speedup_floor_n16=n16["per_iteration_speedup_floor"],
         **{f"batch{b}_over_batch1_throughput_floor": (b / bt[b]["floor_s"]) / bt[1]["systems_per_s"]
            for b in batches if b > 1},
