@@ -140,7 +140,9 @@ def interval_data(traj: Trajectory, *, samples_per_interval: int = 1, skip: int 
 
     Returns
     -------
-    IntervalData with ``L = (S - skip) // samples_per_interval`` rows.
+    IntervalData with ``L = (S - skip) // samples_per_interval`` rows. With ``samples_per_interval = 1`` its
+    integral blocks (``Ixx``, ``Ixu``, ``Ix``, ...) are views of the trajectory's (no copy): write into either in
+    place and the other changes too (clone first).
     """
     if traj.Ixx is None:
         raise ParameterError("traj: has no interval integrals; simulate with integrals=True")

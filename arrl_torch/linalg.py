@@ -55,17 +55,11 @@ def sym_quad(x: torch.Tensor) -> torch.Tensor:
     """Products ``x_a x_b`` for ``a <= b``, row-major (the order of :func:`sym_pairs`). ``x : (*batch, n)`` ->
     ``(*batch, n(n+1)/2)``."""
     n = x.shape[-1]
-    if n <= 32:
-        # Row a of the triangle is x_a times the slice x_{a:}: n products written into one output. For a batch
-        # of 1024 trajectories of 201 states (n = 6) this costs a sixth of gathering x_a and x_b by index
-        # (which tensor indexing does element by element); the products are the same.
-        if not (torch.is_grad_enabled() and x.requires_grad):
-            out = x.new_empty(*x.shape[:-1], n * (n + 1) // 2)
-            i = 0
-            for a in range(n):
-                torch.mul(x[..., a:a + 1], x[..., a:], out=out[..., i:i + n - a])
-                i += n - a
-            return out
+    if 0 < n <= 32:
+        # Row a of the triangle is x_a times the slice x_{a:}: n products and one concatenation, the same products
+        # as gathering x_a and x_b by index, which tensor indexing does element by element (for a batch of 1024
+        # trajectories of 201 states, n = 6, about twice as long). (No out= products: forward-mode AD and
+        # vmap do not take them.)
         return torch.cat([x[..., a:a + 1] * x[..., a:] for a in range(n)], -1)
     a, b = sym_pairs(n, x.device)
     return x[..., a] * x[..., b]

@@ -10,9 +10,10 @@ interleaved: subject and baseline (and, in the profile, every part) are called i
 each keeps its best time, so that a drift of the machine's speed over the run (up to 2x over minutes on a
 shared machine) slows both sides alike and cancels in the ratio; the n <= 16 cases take the best of 3 x the
 repeats (30 rounds, 9 with ``--quick``), which a loaded machine needs for a stable best. Learning over the data QR
-at n = 16 runs those rounds in 8 windows a second apart (3 with ``--quick``), each side keeping its best over all
-of them, and keeps every window's ratio and GEMM rate: the host's speed changes from second to second. The batch
-rows also time the data QR by every reachable LAPACK route (``batch_qr_routes``) and say what the fastest allows.
+at n = 16 runs all those rounds in each of 8 windows a second apart (3 with ``--quick``), each side keeping its
+best over all of them, and keeps every window's ratio and GEMM rate: the host's speed changes from second to
+second. The batch rows also time the data QR by every reachable LAPACK route (``batch_qr_routes``), interleaved
+with a batch-1 learn, and say what the fastest allows.
 Single-threaded (the default) these comparisons are timed in the process's CPU time, so that a call descheduled
 midway on a loaded machine (the longer side more often) does not bias the ratio; with ``--threads`` > 1, in wall
 time.
@@ -396,13 +397,15 @@ def bench_batch(batches, repeat):
 
 def bench_qr_routes(batch, repeat):
     """The data QR of a batch of consensus-size explorations by every route to LAPACK that is reachable here,
-    interleaved round by round (best per system): torch's batched ``geqrf`` on the column-major copy (what the
-    solver runs), SciPy's ``dgeqrf`` and ``dgeqrt`` (block sizes 8 and 16) one matrix a call, NumPy's stacked
-    ``qr(mode="r")``. Also whether a QR from the Gram matrix (Cholesky QR, which would run at the GEMM rate)
-    is possible at all: the count of data matrices whose Gram matrix ``D'D`` fails a Cholesky factorisation,
-    and the range of ``cond(D)``."""
+    interleaved round by round with ``batch`` batch-1 learns in a row (best per system, one clock): torch's batched
+    ``geqrf`` on the column-major copy (what the solver runs), SciPy's ``dgeqrf`` and ``dgeqrt`` (block sizes 8 and
+    16) one matrix a call, NumPy's stacked ``qr(mode="r")``; ``ratio_limit_best_qr``, the batch-1 learn over the
+    fastest, is the highest throughput ratio over batch 1 that a batch costing only its data QR could reach. Also whether
+    a QR from the Gram matrix (Cholesky QR, which would run at the GEMM rate) is possible at all: the count of data
+    matrices whose Gram matrix ``D'D`` fails a Cholesky factorisation, and the range of ``cond(D)``."""
     import scipy.linalg.lapack as la
     data, _ = consensus_data(batch)
+    one, s = consensus_data(1)
     D = _data_matrix(data)                                                          # (b, 200, 78)
     Dc = D.mT.contiguous().mT
     Dn = [np.asfortranarray(x) for x in D.numpy()]
@@ -411,8 +414,23 @@ def bench_qr_routes(batch, repeat):
               "scipy_dgeqrt_nb8": lambda: [la.dgeqrt(8, x) for x in Dn],
               "scipy_dgeqrt_nb16": lambda: [la.dgeqrt(16, x) for x in Dn],
               "numpy_qr_r": lambda: np.linalg.qr(D.numpy(), mode="r")}
-    tm = best_of_each(routes, max(5, repeat))
-    per = {k: v[0] / batch for k, v in tm.items()}
+    # The batch-1 learn as bench_batch times it: many calls in a row each round (best single call), after the
+    # routes' 8 MB of QRs (its first call after them runs with the interpreter's state evicted, a third slower).
+    clock = time.process_time if torch.get_num_threads() == 1 else time.perf_counter
+    tbest = {k: float("inf") for k in [*routes, "batch1_learn"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(max(5, repeat)):
+            for k, fn in routes.items():
+                t = clock()
+                fn()
+                tbest[k] = min(tbest[k], clock() - t)
+            for _ in range(batch):
+                t = clock()
+                learn(one, s["Q"], s["R"], s["K0"], algorithm="reduced")
+                tbest["batch1_learn"] = min(tbest["batch1_learn"], clock() - t)
+    t1 = tbest.pop("batch1_learn")
+    per = {k: v / batch for k, v in tbest.items()}
     gram_fail = int((torch.linalg.cholesky_ex(D.mT @ D).info != 0).sum())
     sv = torch.linalg.svdvals(D)
     cond = sv[..., 0] / sv[..., -1]
@@ -421,9 +439,11 @@ def bench_qr_routes(batch, repeat):
           + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in per.items())
           + f"; Gram-matrix Cholesky fails for {gram_fail} of {batch} (cond(D) {float(cond.min()):.1e} to "
           f"{float(cond.max()):.1e})", flush=True)
+    print(f"  highest ratio over batch 1 (learn {t1 * 1e3:.2f} ms in the same rounds) with the fastest of these QRs "
+          f"and nothing else: {t1 / per[best]:.1f}", flush=True)
     return dict(batch=batch, rows=int(D.shape[-2]), cols=int(D.shape[-1]), per_matrix_s=per, best_route=best,
-                best_per_matrix_s=per[best], gram_cholesky_failures=gram_fail,
-                cond_min=float(cond.min()), cond_max=float(cond.max()))
+                best_per_matrix_s=per[best], batch1_learn_s=t1, ratio_limit_best_qr=t1 / per[best],
+                gram_cholesky_failures=gram_fail, cond_min=float(cond.min()), cond_max=float(cond.max()))
 
 
 def _vm_kb(field):
@@ -496,10 +516,6 @@ def main(argv=None):
     batches = [1, 64, 1024]
     bt = bench_batch(batches, repeat)
     qr_routes = bench_qr_routes(64, repeat)
-    # The highest throughput ratio any reachable QR allows, if every other part of a batched learn were free.
-    qr_routes["ratio_limit_best_qr"] = bt["limits"]["batch1_wall_s"] / qr_routes["best_per_matrix_s"]
-    print(f"  highest ratio over batch 1 with the fastest of these QRs and nothing else: "
-          f"{qr_routes['ratio_limit_best_qr']:.1f}", flush=True)
     print("simulation:", flush=True)
     sim = bench_simulation([1, 64] if args.quick else [1, 1024], 10, args.threads)
     n16 = next(r for r in it_rows if r["n"] == 16)

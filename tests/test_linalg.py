@@ -156,10 +156,11 @@ def test_symmetric_reduction_identity():
     torch.testing.assert_close(sym_to_full(full_to_sym(P), n), P)
 
 
-@pytest.mark.parametrize("n", [1, 6, 32, 33])
+@pytest.mark.parametrize("n", [0, 1, 6, 32, 33])
 def test_sym_quad_is_the_upper_triangle_of_the_outer_product(n):
-    """Both ways sym_quad forms the products (by slices up to n = 32, by index beyond) give the row-major upper
-    triangle of x x' exactly, batched and strided, with and without autograd; its gradient passes gradcheck."""
+    """Both ways sym_quad forms the products (by slices for 1 <= n <= 32, by index otherwise) give the row-major
+    upper triangle of x x' exactly, batched and strided, with and without autograd; its gradient passes gradcheck,
+    and forward-mode AD and vmap go through it (its Jacobian is d(x_a x_b)/dx_c = delta_ac x_b + x_a delta_bc)."""
     g = torch.Generator().manual_seed(n)
     x = torch.randn(3, 5, 2 * n, generator=g, dtype=T)[..., ::2]          # strided last dim
     iu = np.triu_indices(n)
@@ -167,7 +168,14 @@ def test_sym_quad_is_the_upper_triangle_of_the_outer_product(n):
     assert torch.equal(sym_quad(x), ref)
     xg = x[0, :2].clone().requires_grad_()
     assert torch.equal(sym_quad(xg).detach(), ref[0, :2])
+    if n == 0:
+        return
     assert torch.autograd.gradcheck(sym_quad, (xg,))
+    v = x[0, 0]
+    eye = torch.eye(n, dtype=T)
+    jac = eye[iu[0]] * v[iu[1], None] + v[iu[0], None] * eye[iu[1]]
+    torch.testing.assert_close(torch.func.jacfwd(sym_quad)(v), jac, rtol=0, atol=0)
+    assert torch.equal(torch.func.vmap(sym_quad)(x[0]), ref[0])
 
 
 def test_lqr_bad_input():
