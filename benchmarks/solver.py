@@ -400,9 +400,9 @@ def bench_qr_routes(batch, repeat):
     interleaved round by round with ``batch`` batch-1 learns in a row (best per system, one clock): torch's batched
     ``geqrf`` on the column-major copy (what the solver runs), SciPy's ``dgeqrf`` and ``dgeqrt`` (block sizes 8 and
     16) one matrix a call, NumPy's stacked ``qr(mode="r")``; ``ratio_limit_best_qr``, the batch-1 learn over the
-    fastest, is the highest throughput ratio over batch 1 that a batch costing only its data QR could reach. Also whether
-    a QR from the Gram matrix (Cholesky QR, which would run at the GEMM rate) is possible at all: the count of data
-    matrices whose Gram matrix ``D'D`` fails a Cholesky factorisation, and the range of ``cond(D)``."""
+    fastest, is the highest throughput ratio over batch 1 that a batch costing only its data QR could reach. Also
+    whether a QR from the Gram matrix (Cholesky QR, which would run at the GEMM rate) is possible at all: the count
+    of data matrices whose Gram matrix ``D'D`` fails a Cholesky factorisation, and the range of ``cond(D)``."""
     import scipy.linalg.lapack as la
     data, _ = consensus_data(batch)
     one, s = consensus_data(1)
