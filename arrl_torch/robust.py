@@ -65,7 +65,7 @@ import torch
 from ._checks import ShapeError
 from .data import IntervalData, interval_data
 from .learn import LearnResult, learn
-from .linalg import sym_pairs
+from .linalg import sym_pairs, sym_quad
 from .simulate import Trajectory
 from .errors import ParameterError
 from ._checks import broadcast_shapes
@@ -157,8 +157,7 @@ def integral_regression(traj: Trajectory, *, structure: str = "product_rule", dr
     X = M[..., :k]
     sc = torch.maximum(X.amax(-2, keepdim=True), X.amin(-2, keepdim=True).neg()).clamp_min(1e-300)  # max |X|
     X.div_(sc)
-    for j, (a, b) in enumerate(zip(*(v.tolist() for v in sym_pairs(n, M.device)))):   # z = q(x), by column
-        M[..., k + j] = traj.x[..., a] * traj.x[..., b]
+    M[..., k:k + p] = sym_quad(traj.x)                                              # z = q(x)
     Rall = _cholqr2_r(M)
     RX, Rz = Rall[..., :k, :k], Rall[..., :k, k:]
     scale = sc.squeeze(-2)                                                          # (*b, k)
